@@ -192,7 +192,7 @@ class ClampedBeta(Beta):
 
     eps = 1e-6
 
-    def sample(self, sample_shape=torch.Size()):
+    def sample(self, sample_shape=()):
         return super().sample(sample_shape).clamp(self.eps, 1.0 - self.eps)
 
 
@@ -797,7 +797,7 @@ def train(args: Args) -> dict:
         optimizer.load_state_dict(checkpoint["optimizer"])
         normalizer.load_state_dict(checkpoint["normalizer"])
         episodes.load_state_dict(checkpoint["episodes"])
-        for env, state in zip(envs.envs, checkpoint["env_states"]):
+        for env, state in zip(envs.envs, checkpoint["env_states"], strict=True):
             load_env_state(env, state)
         next_obs = checkpoint["next_obs"].to(device)
         load_rng_state(checkpoint["rng"])
@@ -899,7 +899,7 @@ def train(args: Args) -> dict:
         # PPO-clip update (Schulman et al. 2017), the same for every head: only log_prob and
         # entropy of the head's distribution enter the losses.
         clip_fractions = []
-        for epoch in range(args.update_epochs):
+        for _epoch in range(args.update_epochs):
             permutation = torch.randperm(batch_size, device=device)
             for start in range(0, batch_size, minibatch_size):
                 index = permutation[start : start + minibatch_size]
