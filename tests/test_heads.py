@@ -1,0 +1,282 @@
+"""Properties of every policy head, checked against brute force or closed forms.
+
+The heads are imported from ppo_unimodal.py; tests/test_copies.py shows the other scripts
+hold identical copies, so these properties hold for them too.
+"""
+
+import math
+from types import SimpleNamespace
+
+import pytest
+import torch
+from torch.distributions import kl_divergence
+
+import ppo_unimodal as ppo
+
+OBS_DIM, ACTION_DIM, BATCH = 7, 3, 16
+
+# (policy, unimodal variant, learn tau): every head and every unimodal variant
+CONFIGS = [(policy, "poisson", False) for policy in ppo.HEADS]
+CONFIGS += [("unimodal", "paper", False), ("unimodal", "released", False)]
+CONFIGS += [("unimodal", "poisson", True), ("gibbs", "poisson", True)]
+IDS = [f"{policy}-{variant}{'-learn-tau' if learn else ''}" for policy, variant, learn in CONFIGS]
+
+
+def head_args(policy, variant="poisson", learn_tau=False, num_bins=5, tau=None, hidden_size=32):
+    if learn_tau and policy == "gibbs" and tau is None:
+        tau = 2.0  # gibbs' default 1.5 sits on the default lower bound
+    return SimpleNamespace(
+        policy=policy,
+        num_bins=num_bins,
+        tau=tau,
+        learn_tau=learn_tau,
+        tau_min=1.5,
+        tau_max=3.0,
+        unimodal_variant=variant,
+        hidden_size=hidden_size,
+        value_hidden_size=hidden_size,
+    )
+
+
+def make_agent(policy, variant="poisson", learn_tau=False, seed=0, spread=3.0, **kwargs):
+    """An agent whose head outputs are far from their initial near-uniform values, so the
+    comparisons below see varied distributions."""
+    torch.manual_seed(seed)
+    agent = ppo.Agent(OBS_DIM, ACTION_DIM, head_args(policy, variant, learn_tau, **kwargs))
+    with torch.no_grad():
+        for name, parameter in agent.head.named_parameters():
+            if name != "rate.bias":  # keep the unimodal rate near the centre of the bins
+                parameter.add_(spread * torch.randn_like(parameter) / math.sqrt(parameter.shape[-1]))
+    return agent
+
+
+def observations(seed=1):
+    return torch.randn(BATCH, OBS_DIM, generator=torch.Generator().manual_seed(seed))
+
+
+def gaussian_log_prob(x, mean, std):
+    return (-((x - mean) ** 2) / (2 * std**2) - std.log() - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+
+def log_beta_function(a, b):
+    return torch.lgamma(a) + torch.lgamma(b) - torch.lgamma(a + b)
+
+
+@pytest.mark.parametrize(("policy", "variant", "learn_tau"), CONFIGS, ids=IDS)
+def test_log_prob_entropy_kl_match_brute_force(policy, variant, learn_tau):
+    p_agent, q_agent = make_agent(policy, variant, learn_tau, seed=0), make_agent(policy, variant, learn_tau, seed=1)
+    obs = observations()
+    with torch.no_grad():
+        p, q = p_agent.distribution(obs), q_agent.distribution(obs)
+        sample = p.sample()
+        assert sample.shape == (BATCH, ACTION_DIM)
+        if policy in ("gibbs", "ordinal", "unimodal"):
+            p_table, q_table = p.base_dist.probs, q.base_dist.probs
+            assert p_table.shape == (BATCH, ACTION_DIM, 5)
+            assert (p_table >= 0).all()
+            torch.testing.assert_close(p_table.sum(-1), torch.ones(BATCH, ACTION_DIM))
+            chosen = p_table.gather(-1, sample.long().unsqueeze(-1)).squeeze(-1)
+            expected_log_prob = chosen.log().sum(-1)
+            expected_entropy = -(p_table * p_table.log()).sum((-1, -2))
+            expected_kl = (p_table * (p_table.log() - q_table.log())).sum((-1, -2))
+        elif policy == "beta":
+            a1, b1 = p.base_dist.concentration1, p.base_dist.concentration0
+            a2, b2 = q.base_dist.concentration1, q.base_dist.concentration0
+            assert (a1 >= 1).all() and (b1 >= 1).all()
+            expected_log_prob = (
+                (a1 - 1) * sample.log() + (b1 - 1) * (1 - sample).log() - log_beta_function(a1, b1)
+            ).sum(-1)
+            expected_entropy = (
+                log_beta_function(a1, b1)
+                - (a1 - 1) * torch.digamma(a1)
+                - (b1 - 1) * torch.digamma(b1)
+                + (a1 + b1 - 2) * torch.digamma(a1 + b1)
+            ).sum(-1)
+            expected_kl = (
+                log_beta_function(a2, b2)
+                - log_beta_function(a1, b1)
+                + (a1 - a2) * torch.digamma(a1)
+                + (b1 - b2) * torch.digamma(b1)
+                + (a2 - a1 + b2 - b1) * torch.digamma(a1 + b1)
+            ).sum(-1)
+        else:
+            m1, s1, m2, s2 = p.base_dist.loc, p.base_dist.scale, q.base_dist.loc, q.base_dist.scale
+            if policy == "gaussian-tanh":
+                assert m1.abs().max() <= 1
+            expected_log_prob = gaussian_log_prob(sample, m1, s1)
+            expected_entropy = (0.5 * torch.log(2 * math.pi * math.e * s1**2)).sum(-1)
+            expected_kl = ((s2 / s1).log() + (s1**2 + (m1 - m2) ** 2) / (2 * s2**2) - 0.5).sum(-1)
+        torch.testing.assert_close(p.log_prob(sample), expected_log_prob, rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(p.entropy(), expected_entropy, rtol=1e-4, atol=1e-4)
+        torch.testing.assert_close(kl_divergence(p, q), expected_kl, rtol=1e-4, atol=1e-4)
+        assert expected_kl.min() > 0  # the two agents differ, so the comparison above is not 0 = 0
+        torch.testing.assert_close(kl_divergence(p, p), torch.zeros(BATCH), rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize(("policy", "variant", "learn_tau"), CONFIGS, ids=IDS)
+def test_actions_inside_bounds(policy, variant, learn_tau):
+    agent = make_agent(policy, variant, learn_tau, spread=30.0)
+    obs = 10 * observations()
+    with torch.no_grad():
+        samples = agent.distribution(obs).sample((50,))
+        actions = agent.to_unit_action(samples)
+        deterministic = agent.deterministic_action(obs)
+    assert actions.shape == (50, BATCH, ACTION_DIM) and deterministic.shape == (BATCH, ACTION_DIM)
+    assert actions.abs().max() <= 1 and deterministic.abs().max() <= 1
+    if policy in ("gibbs", "ordinal", "unimodal"):  # bin j stands for -1 + 2j / (K - 1)
+        bins = torch.linspace(-1, 1, 5)
+        assert torch.isclose(actions.unsqueeze(-1), bins).any(-1).all()
+
+
+@pytest.mark.parametrize(("policy", "variant", "learn_tau"), CONFIGS, ids=IDS)
+@pytest.mark.parametrize("scale", [1e3, -1e3, 1e6])
+def test_finite_gradients_for_extreme_outputs(policy, variant, learn_tau, scale):
+    agent = make_agent(policy, variant, learn_tau)
+    features = torch.full((BATCH, 32), 1.0) * torch.sign(torch.randn(BATCH, 32)) * abs(scale)
+    with torch.no_grad():
+        for parameter in agent.head.parameters():
+            if parameter.dim() == 2:
+                parameter.mul_(math.copysign(1.0, scale))
+        sample = agent.head(features).sample()
+    dist = agent.head(features)
+    loss = dist.log_prob(sample).mean() + dist.entropy().mean()
+    assert torch.isfinite(loss), loss
+    loss.backward()
+    for name, parameter in agent.head.named_parameters():
+        assert parameter.grad is not None and torch.isfinite(parameter.grad).all(), name
+
+
+def unimodal_head_with_rates(rates, tau, num_bins, variant="poisson"):
+    """A unimodal head whose Poisson rate for action dimension i is rates[i] (zero features)."""
+    args = head_args("unimodal", variant, num_bins=num_bins, tau=tau)
+    head = ppo.make_head(args, 4, len(rates))
+    with torch.no_grad():
+        head.rate.weight.zero_()
+        head.rate.bias.copy_(torch.tensor([math.log(math.expm1(rate)) for rate in rates]))
+    return head, torch.zeros(1, 4)
+
+
+# Rates away from integers: at an integer f the Poisson pmf has two equal modes, f - 1 and f.
+RATES = [0.01, 0.3, 0.75, 1.5, 2.25, 3.7, 5.5, 8.25, 13.6, 20.4, 49.5]
+
+
+@pytest.mark.parametrize("num_bins", [2, 5, 9, 11, 15, 21])
+@pytest.mark.parametrize("tau", [0.5, 1.0, 1.5, 2.5, 3.0])
+def test_poisson_head_is_unimodal_with_mode_floor_rate(num_bins, tau):
+    head, features = unimodal_head_with_rates(RATES, tau, num_bins)
+    with torch.no_grad():
+        probs = head(features).base_dist.probs[0]
+        log_probs = head(features).base_dist.logits[0]  # compared in log space: p underflows
+        rates = head.poisson_rate(features)[0]
+    for dimension, rate in enumerate(rates.tolist()):
+        mode = min(max(math.floor(rate), 0), num_bins - 1)
+        assert int(probs[dimension].argmax()) == mode, (rate, probs[dimension])
+        steps = log_probs[dimension, 1:] - log_probs[dimension, :-1]
+        assert (steps[:mode] > 0).all() and (steps[mode:] < 0).all(), (rate, log_probs[dimension])
+
+
+def test_printed_minus_sign_gives_a_u_shape():
+    """The paper prints softmax(-h / tau); with h the log-pmf that puts the minimum near f."""
+    head, features = unimodal_head_with_rates([3.5, 5.5, 7.5], 2.5, 11)
+    with torch.no_grad():
+        printed_sign = torch.softmax(-head.logits(features)[0], -1)
+    for dimension, rate in enumerate([3.5, 5.5, 7.5]):
+        p = printed_sign[dimension]
+        assert int(p.argmin()) == math.floor(rate)
+        assert p[0] > p[math.floor(rate)] and p[-1] > p[math.floor(rate)]
+
+
+@pytest.mark.parametrize("num_bins", [3, 5, 11, 21])
+@pytest.mark.parametrize("variant", ["poisson", "paper"])
+def test_initial_poisson_rate_is_centred(num_bins, variant):
+    torch.manual_seed(0)
+    agent = ppo.Agent(OBS_DIM, ACTION_DIM, head_args("unimodal", variant, num_bins=num_bins))
+    rates = agent.head.poisson_rate(agent.actor_torso(observations()))
+    assert (rates.floor() == (num_bins - 1) // 2).all()
+    if variant == "poisson":
+        modes = agent.distribution(observations()).base_dist.probs.argmax(-1)
+        assert (modes == (num_bins - 1) // 2).all()
+
+
+@pytest.mark.parametrize("num_bins", [5, 11, 21])
+@pytest.mark.parametrize("tau", [1.0, 2.5])
+def test_paper_variant_puts_the_mode_on_bin_zero(num_bins, tau):
+    """The printed ordinal step on top of p: successive logit differences are logit(p_l),
+    positive only where p_l > 1/2, so the mode is bin 0 and the head is not unimodal around f."""
+    head, features = unimodal_head_with_rates(RATES, tau, num_bins, variant="paper")
+    poisson_head, _ = unimodal_head_with_rates(RATES, tau, num_bins, variant="poisson")
+    with torch.no_grad():
+        logits = head.logits(features)[0].double()
+        log_p = poisson_head.logits(features)[0].double().log_softmax(-1)
+        probs = head(features).base_dist.probs[0]
+    log_odds = log_p - torch.log1p(-log_p.exp())
+    torch.testing.assert_close(logits[:, 1:] - logits[:, :-1], log_odds[:, 1:], rtol=1e-4, atol=1e-3)
+    assert (probs.argmax(-1) == 0).all()
+
+
+def test_released_variant_is_near_bang_bang():
+    """j = 1..K, rate bias 0, per-bin transform: at initialization about half the mass sits on
+    each end bin, and for rates 1.5 to 12 over 80 % of it on the last bin (+1)."""
+    torch.manual_seed(0)
+    agent = ppo.Agent(OBS_DIM, ACTION_DIM, head_args("unimodal", "released", num_bins=11, tau=2.5))
+    probs = agent.distribution(observations()).base_dist.probs
+    assert ((probs[..., 0] > 0.4) & (probs[..., 0] < 0.6)).all()
+    assert ((probs[..., -1] > 0.4) & (probs[..., -1] < 0.6)).all()
+    head, features = unimodal_head_with_rates([1.5, 3.0, 5.0, 8.0, 12.0], 2.5, 11, variant="released")
+    with torch.no_grad():
+        last_bin_mass = head(features).base_dist.probs[0, :, -1]
+    assert (last_bin_mass > 0.8).all(), last_bin_mass
+
+
+def test_ordinal_logits_are_a_cumulative_sum():
+    """L_k - L_0 = l_1 + ... + l_k: the ordinal head is a softmax over a cumulative sum."""
+    agent = make_agent("ordinal")
+    features = agent.actor_torso(observations())
+    with torch.no_grad():
+        scores = agent.head.scores(features).unflatten(-1, (ACTION_DIM, 5))
+        logits = agent.head.logits(features)
+    torch.testing.assert_close(logits[..., 1:] - logits[..., :1], scores[..., 1:].cumsum(-1), rtol=1e-5, atol=1e-5)
+
+
+def test_log_one_minus_softmax_is_exact_where_p_rounds_to_one():
+    z = torch.tensor([[0.0, -30.0, -40.0, 5.0], [50.0, 0.0, 0.0, 0.0]])
+    exact = torch.log1p(-torch.softmax(z.double(), -1))
+    exact[1, 0] = torch.logsumexp(z[1, 1:].double(), 0) - torch.logsumexp(z[1].double(), 0)
+    result = ppo.log_one_minus_softmax(z)
+    assert torch.isfinite(result).all()
+    torch.testing.assert_close(result.double(), exact, rtol=1e-5, atol=1e-5)
+
+
+def test_learned_tau_stays_in_bounds_and_gets_gradient():
+    torch.manual_seed(0)
+    agent = ppo.Agent(OBS_DIM, ACTION_DIM, head_args("unimodal", learn_tau=True))
+    temperature = agent.head.temperature
+    torch.testing.assert_close(temperature(), torch.full((ACTION_DIM,), 2.5))
+    for rho in (-30.0, 0.0, 30.0):
+        with torch.no_grad():
+            temperature.rho.fill_(rho)
+        tau = temperature()
+        assert ((tau >= 1.5) & (tau <= 3.0)).all()
+    with torch.no_grad():
+        temperature.rho.fill_(4.0)  # near the upper bound a clamp would pass no gradient
+    dist = agent.distribution(observations())
+    dist.entropy().mean().backward()
+    assert (temperature.rho.grad.abs() > 0).all()
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"num_bins": 1}, "--num-bins must be at least 2"),
+        ({"tau": 0.0}, "--tau must be positive"),
+        ({"tau": -1.0}, "--tau must be positive"),
+        ({"learn_tau": True, "tau": 2.0, "tau_min": 3.5}, "must be below --tau-max"),
+        ({"learn_tau": True, "tau": 3.5}, "strictly between"),
+    ],
+)
+def test_bad_head_settings_are_rejected(overrides, message):
+    args = head_args("unimodal")
+    for key, value in overrides.items():
+        setattr(args, key, value)
+    with pytest.raises(ppo.UsageError, match=message):
+        ppo.Agent(OBS_DIM, ACTION_DIM, args)
