@@ -494,7 +494,9 @@ class RunningMeanStd:
         self.mean, self.var, self.count = np.zeros(shape), np.ones(shape), 1e-4
 
     def update(self, batch: np.ndarray) -> None:
-        batch_mean, batch_var, batch_count = batch.mean(0), batch.var(0), batch.shape[0]
+        batch_count = batch.shape[0]
+        batch_mean = batch.sum(0) / batch_count
+        batch_var = ((batch - batch_mean) ** 2).sum(0) / batch_count  # np.var is slower on the hot path
         delta, total = batch_mean - self.mean, self.count + batch_count
         self.mean = self.mean + delta * batch_count / total
         self.var = (
@@ -555,6 +557,8 @@ class EpisodeTracker:
     def step(self, reward: np.ndarray, episode_end: np.ndarray) -> list[tuple[float, int]]:
         self.returns += reward
         self.lengths += 1
+        if not episode_end.any():
+            return []
         finished = [(float(self.returns[i]), int(self.lengths[i])) for i in np.flatnonzero(episode_end)]
         self.recent.extend(episode_return for episode_return, _ in finished)
         self.returns[episode_end], self.lengths[episode_end] = 0.0, 0
@@ -785,7 +789,7 @@ def train(args: Args) -> dict:
     eval_env = make_env(args.env_id)
     obs_dim, action_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
     agent = Agent(obs_dim, action_dim, args).to(device)
-    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, foreach=True)
     normalizer = Normalizer(obs_dim, args.num_envs, args.gamma)
     episodes = EpisodeTracker(args.num_envs)
     raw_obs, _ = envs.reset(seed=args.seed)
@@ -933,7 +937,7 @@ def train(args: Args) -> dict:
                 check_finite(iteration, policy_loss=policy_loss, value_loss=value_loss, entropy=entropy_loss)
                 optimizer.zero_grad()
                 loss.backward()
-                grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm, foreach=True)
                 check_finite(iteration, gradient_norm=grad_norm)
                 optimizer.step()
             if args.target_kl is not None and approx_kl > args.target_kl:
