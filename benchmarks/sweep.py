@@ -1,0 +1,298 @@
+"""Run a grid of training runs as independent processes and aggregate them into RESULTS.md.
+
+Every finished run leaves a small record, benchmarks/records/<run id>.json (its summary.json
+and a down-sampled learning curve), which is meant to be committed: the sweep skips every run
+whose record exists, so it resumes from what is committed, on any machine, and RESULTS.md is
+regenerated from the records alone.
+
+Usage:
+    python benchmarks/sweep.py --workers 2                 # run what is missing, then aggregate
+    python benchmarks/sweep.py --groups ppo-heads --workers 2
+    python benchmarks/sweep.py --list-runs                    # show the grid and what is done
+    python benchmarks/sweep.py --aggregate-only            # rewrite RESULTS.md (and plots)
+    python benchmarks/sweep.py --slurm sweep.sbatch        # the same grid as a SLURM array
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+ROOT = Path(__file__).resolve().parent.parent
+BENCHMARKS = ROOT / "benchmarks"
+RECORDS = BENCHMARKS / "records"
+RUNS = BENCHMARKS / "runs"  # full run folders (TensorBoard logs); not committed
+SEEDS = (1, 2, 3)
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One training run of the grid."""
+
+    group: str
+    script: str
+    env_id: str
+    policy: str
+    seed: int
+    total_timesteps: int
+    num_bins: int = 11
+    variant: str = "poisson"
+    learn_tau: bool = False
+
+    @property
+    def label(self) -> str:
+        """The row this run belongs to in RESULTS.md (all seeds together)."""
+        name = self.policy
+        if self.policy == "unimodal":
+            name += f" ({self.variant}{', learned tau' if self.learn_tau else ''})"
+        return name
+
+    @property
+    def run_id(self) -> str:
+        variant = f"-{self.variant}" if self.policy == "unimodal" else ""
+        tau = "-learn-tau" if self.learn_tau else ""
+        return f"{self.script}__{self.env_id}__{self.policy}{variant}{tau}__K{self.num_bins}__{self.total_timesteps}__s{self.seed}"
+
+    def command(self) -> list[str]:
+        command = [sys.executable, str(ROOT / f"{self.script}_unimodal.py"), "--env-id", self.env_id]
+        command += ["--policy", self.policy, "--seed", str(self.seed), "--total-timesteps", str(self.total_timesteps)]
+        command += ["--output-dir", str(RUNS), "--run-name", self.run_id, "--torch-threads", "1"]
+        if self.policy in ("gibbs", "ordinal", "unimodal"):
+            command += ["--num-bins", str(self.num_bins)]
+        if self.policy == "unimodal":
+            command += ["--unimodal-variant", self.variant]
+        if self.learn_tau:
+            command += ["--learn-tau"]
+        return command
+
+
+def grid() -> list[Cell]:
+    cells = []
+    for env_id in ("Hopper-v4", "HalfCheetah-v4"):
+        for policy in ("gaussian", "gaussian-tanh", "beta", "gibbs", "ordinal", "unimodal"):
+            cells += [Cell("ppo-heads", "ppo", env_id, policy, seed, 300_000) for seed in SEEDS]
+    # Humanoid: the better of gibbs and ordinal in the paper's table (5443 vs 4941) is gibbs.
+    for policy in ("gaussian", "unimodal", "gibbs"):
+        cells += [Cell("ppo-humanoid", "ppo", "Humanoid-v4", policy, seed, 1_000_000) for seed in SEEDS]
+    for script in ("trpo", "acktr"):
+        for policy in ("gaussian", "unimodal"):
+            cells += [Cell("trpo-acktr", script, "Hopper-v4", policy, seed, 300_000) for seed in SEEDS]
+    for variant in ("poisson", "paper", "released"):
+        for learn_tau in (False, True):
+            cells += [Cell("unimodal-variants", "ppo", "Hopper-v4", "unimodal", seed, 300_000, variant=variant,
+                           learn_tau=learn_tau) for seed in SEEDS]  # fmt: skip
+    return cells
+
+
+@dataclass
+class Args:
+    groups: list[str] = field(default_factory=lambda: ["ppo-heads", "trpo-acktr", "unimodal-variants", "ppo-humanoid"])
+    """groups of the grid to run, in this order"""
+    workers: int = 2
+    """runs in parallel, each a separate process with one torch thread"""
+    list_runs: bool = False
+    """only print the grid and which runs have records"""
+    aggregate_only: bool = False
+    """only rewrite RESULTS.md and the plots from the records"""
+    slurm: str | None = None
+    """write a SLURM array script for the selected groups to this path and exit"""
+    run_index: int | None = None
+    """internal (SLURM array task): run the cell with this index of the selected groups"""
+    max_runs: int | None = None
+    """stop starting new runs after this many (for a sweep spread over several sessions)"""
+
+
+def record_path(cell: Cell) -> Path:
+    return RECORDS / f"{cell.run_id}.json"
+
+
+def learning_curve(run_dir: Path, tag: str, points: int = 100) -> list[tuple[int, float]]:
+    """The scalar `tag` from the run's TensorBoard files, averaged into at most `points` bins."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    accumulator = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    accumulator.Reload()
+    if tag not in accumulator.Tags()["scalars"]:
+        return []
+    steps = np.array([event.step for event in accumulator.Scalars(tag)])
+    values = np.array([event.value for event in accumulator.Scalars(tag)])
+    if len(steps) <= points:
+        return [(int(s), float(v)) for s, v in zip(steps, values, strict=True)]
+    edges = np.linspace(steps.min(), steps.max() + 1, points + 1)
+    curve = []
+    for low, high in zip(edges[:-1], edges[1:], strict=True):
+        inside = (steps >= low) & (steps < high)
+        if inside.any():
+            curve.append((int(steps[inside].max()), float(values[inside].mean())))
+    return curve
+
+
+def run_cell(cell: Cell) -> str:
+    if record_path(cell).exists():
+        return f"skip {cell.run_id} (recorded)"
+    start = time.time()
+    log = RUNS / f"{cell.run_id}.log"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "w") as output:
+        process = subprocess.run(cell.command(), cwd=ROOT, stdout=output, stderr=subprocess.STDOUT)
+    if process.returncode != 0:
+        return f"FAILED {cell.run_id} (exit {process.returncode}, see {log})"
+    run_dir = RUNS / cell.run_id
+    summary = json.loads((run_dir / "summary.json").read_text())
+    record = {
+        "cell": cell.__dict__,
+        "run_id": cell.run_id,
+        "final_eval_mean": summary["final_eval_mean"],
+        "final_eval_std": summary["final_eval_std"],
+        "steps_per_second": summary["steps_per_second"],
+        "wall_time_seconds": summary["wall_time_seconds"],
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}",
+        "finished": time.strftime("%Y-%m-%d %H:%M"),
+        "episodic_return": learning_curve(run_dir, "charts/episodic_return"),
+        "eval_return": learning_curve(run_dir, "eval/episodic_return"),
+    }
+    RECORDS.mkdir(parents=True, exist_ok=True)
+    temporary = record_path(cell).with_suffix(".tmp")
+    temporary.write_text(json.dumps(record, indent=1))
+    os.replace(temporary, record_path(cell))
+    return f"done {cell.run_id}: eval {record['final_eval_mean']:.1f}, {time.time() - start:.0f} s"
+
+
+def load_records() -> list[dict]:
+    return [json.loads(path.read_text()) for path in sorted(RECORDS.glob("*.json"))]
+
+
+def aggregate(cells: list[Cell]) -> None:
+    """RESULTS.md: one table per group, mean and std over seeds of the final deterministic
+    evaluation return and of steps/s; plus learning-curve PNGs when matplotlib is present."""
+    records = {record["run_id"]: record for record in load_records()}
+    lines = [
+        "# Results",
+        "",
+        "Generated by `python benchmarks/sweep.py --aggregate-only` from benchmarks/records/.",
+        "",
+    ]
+    lines += [
+        "Final return: deterministic evaluation (10 episodes) at the end of each run, mean +- std over seeds.",
+        "",
+    ]
+    for group in dict.fromkeys(cell.group for cell in cells):
+        group_cells = [cell for cell in cells if cell.group == group]
+        lines += [f"## {group}", "", "| script | env | head | K | steps | seeds done | final return | steps/s |"]
+        lines += ["|---|---|---|---|---|---|---|---|"]
+        rows = {}
+        for cell in group_cells:
+            rows.setdefault((cell.script, cell.env_id, cell.label, cell.num_bins, cell.total_timesteps), []).append(
+                cell
+            )
+        for (script, env_id, label, num_bins, steps), row_cells in rows.items():
+            done = [records[cell.run_id] for cell in row_cells if cell.run_id in records]
+            returns = [record["final_eval_mean"] for record in done]
+            speed = [record["steps_per_second"] for record in done]
+            result = f"{np.mean(returns):.0f} +- {np.std(returns):.0f}" if returns else "-"
+            rate = f"{np.mean(speed):.0f}" if speed else "-"
+            k = num_bins if label.split()[0] in ("gibbs", "ordinal", "unimodal") else "-"
+            lines.append(
+                f"| {script} | {env_id} | {label} | {k} | {steps:,} | {len(done)}/{len(row_cells)} | {result} | {rate} |"
+            )
+        lines.append("")
+    machines = sorted({record["machine"] for record in records.values()})
+    lines += [f"Machines: {'; '.join(machines) or 'none yet'}.", ""]
+    (BENCHMARKS / "RESULTS.md").write_text("\n".join(lines))
+    print(f"wrote {BENCHMARKS / 'RESULTS.md'} from {len(records)} records")
+    plot_curves(cells, records)
+
+
+def plot_curves(cells: list[Cell], records: dict) -> None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("learning-curve plots skipped: matplotlib is not installed (pip install -r requirements-bench.txt)")
+        return
+    for group in dict.fromkeys(cell.group for cell in cells):
+        for env_id in dict.fromkeys(cell.env_id for cell in cells if cell.group == group):
+            figure, axis = plt.subplots(figsize=(7, 4.5))
+            rows = {}
+            for cell in cells:
+                if cell.group == group and cell.env_id == env_id and cell.run_id in records:
+                    rows.setdefault(f"{cell.script} {cell.label}", []).append(records[cell.run_id]["episodic_return"])
+            for label, curves in rows.items():
+                grid_steps = np.linspace(0, max(curve[-1][0] for curve in curves), 100)
+                values = np.array([np.interp(grid_steps, *zip(*curve, strict=True)) for curve in curves])
+                mean, spread = values.mean(0), values.std(0)
+                axis.plot(grid_steps, mean, label=f"{label} ({len(curves)} seeds)")
+                axis.fill_between(grid_steps, mean - spread, mean + spread, alpha=0.2)
+            if not rows:
+                plt.close(figure)
+                continue
+            axis.set_xlabel("environment steps")
+            axis.set_ylabel("training episode return")
+            axis.set_title(f"{group}: {env_id} (mean +- std over seeds)")
+            axis.legend(fontsize=8)
+            figure.tight_layout()
+            figure.savefig(BENCHMARKS / f"curves_{group}_{env_id}.png", dpi=100)
+            plt.close(figure)
+
+
+def write_slurm(path: str, cells: list[Cell], groups: list[str]) -> None:
+    selection = " ".join(groups)
+    script = f"""#!/bin/bash
+#SBATCH --job-name=unimodal-sweep
+#SBATCH --array=0-{len(cells) - 1}
+#SBATCH --cpus-per-task=1
+#SBATCH --time=24:00:00
+#SBATCH --output=benchmarks/runs/slurm-%A_%a.log
+# One grid cell per array task; afterwards, on any node:
+#   python benchmarks/sweep.py --groups {selection} --aggregate-only
+cd {ROOT}
+python benchmarks/sweep.py --groups {selection} --run-index $SLURM_ARRAY_TASK_ID
+"""
+    Path(path).write_text(script)
+    print(f"wrote {path}: {len(cells)} array tasks; submit with: sbatch {path}")
+
+
+def main() -> None:
+    args = tyro.cli(Args)
+    unknown = set(args.groups) - {cell.group for cell in grid()}
+    if unknown:
+        sys.exit(f"error: unknown group(s) {', '.join(sorted(unknown))}")
+    cells = sorted(
+        (cell for cell in grid() if cell.group in args.groups), key=lambda cell: args.groups.index(cell.group)
+    )
+    if args.list_runs:
+        for index, cell in enumerate(cells):
+            print(f"{index:3d} {'done ' if record_path(cell).exists() else 'todo '} {cell.run_id}")
+        return
+    if args.slurm:
+        write_slurm(args.slurm, cells, args.groups)
+        return
+    if args.run_index is not None:
+        print(run_cell(cells[args.run_index]))  # a run shared by two groups is skipped the second time
+        return
+    if not args.aggregate_only:
+        unique = {cell.run_id: cell for cell in cells}  # a run shared by two groups runs once
+        todo = [cell for cell in unique.values() if not record_path(cell).exists()][: args.max_runs]
+        print(
+            f"{len(cells) - len(todo)} of {len(cells)} runs recorded; starting {len(todo)} with {args.workers} workers"
+        )
+        with ThreadPoolExecutor(args.workers) as pool:
+            for future in as_completed([pool.submit(run_cell, cell) for cell in todo]):
+                print(future.result(), flush=True)
+    aggregate(cells)
+
+
+if __name__ == "__main__":
+    main()
