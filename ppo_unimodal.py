@@ -1012,6 +1012,9 @@ def main() -> None:
     except NonFiniteError as error:
         print(f"error: {error}; stopped, any earlier checkpoint is kept unchanged", file=sys.stderr)
         sys.exit(1)
+    except KeyboardInterrupt:  # the second Ctrl-C: stop now, without saving
+        print("stopped without saving", file=sys.stderr)
+        sys.exit(130)
 
 
 if __name__ == "__main__":
