@@ -1,0 +1,411 @@
+"""Tests of trpo_unimodal.py: the Fisher-vector product against explicit Fisher matrices,
+conjugate gradient, the line search, every head on a tiny budget, bad input, and learning."""
+
+import itertools
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from conftest import run_script, tensorboard_tags
+
+import trpo_unimodal as trpo
+
+torch.set_num_threads(1)  # the machine is shared; these networks are tiny
+
+OBS_DIM, ACTION_DIM, HIDDEN, BATCH = 3, 2, 4, 5
+
+# (policy, extra Args fields): all six heads, the unimodal variants and a learned temperature
+HEAD_CASES = [
+    ("gaussian", {}),
+    ("gaussian-tanh", {}),
+    ("beta", {}),
+    ("gibbs", {}),
+    ("ordinal", {}),
+    ("unimodal", {}),
+    ("unimodal", {"unimodal_variant": "paper"}),
+    ("unimodal", {"unimodal_variant": "released"}),
+    ("unimodal", {"learn_tau": True}),
+    ("gibbs", {"learn_tau": True, "tau": 2.0}),
+]
+DISCRETE_CASES = [case for case in HEAD_CASES if case[0] in ("gibbs", "ordinal", "unimodal")]
+CONTINUOUS_CASES = [case for case in HEAD_CASES if case[0] in ("gaussian", "gaussian-tanh", "beta")]
+
+
+def case_id(case) -> str:
+    policy, extra = case
+    return "-".join([policy, *(f"{k}={v}" for k, v in extra.items())])
+
+
+def small_agent(policy: str, extra: dict, num_bins: int = 3, seed: int = 0) -> trpo.Agent:
+    """A tiny float64 agent whose head is moved off its initialization, so the Fisher is generic."""
+    torch.manual_seed(seed)
+    args = trpo.Args(policy=policy, num_bins=num_bins, hidden_size=HIDDEN, value_hidden_size=HIDDEN, **extra)
+    agent = trpo.Agent(OBS_DIM, ACTION_DIM, args).double()
+    with torch.no_grad():
+        for parameter in agent.head.parameters():
+            parameter.add_(0.3 * torch.randn_like(parameter))
+    return agent
+
+
+def observations(seed: int = 1) -> torch.Tensor:
+    return torch.randn(BATCH, OBS_DIM, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+
+
+def fvp_matrix(agent: trpo.Agent, obs: torch.Tensor) -> torch.Tensor:
+    """The matrix of v -> F v (no damping), column by column from fisher_vector_product."""
+    with torch.no_grad():
+        old_dist = agent.distribution(obs)
+    product = trpo.fisher_vector_product(agent, obs, old_dist, damping=0.0)
+    size = sum(p.numel() for p in trpo.policy_parameters(agent))
+    return torch.stack([product(column) for column in torch.eye(size, dtype=torch.float64)], dim=1)
+
+
+def flat_gradient(scalar: torch.Tensor, parameters) -> torch.Tensor:
+    return trpo.flat_concat(torch.autograd.grad(scalar, parameters, retain_graph=True, allow_unused=True), parameters)
+
+
+def kl_hessian(agent: trpo.Agent, obs: torch.Tensor) -> torch.Tensor:
+    """Autograd Hessian of the mean KL(old || new) in the flat policy parameters, at new = old,
+    built independently of the FVP code (torch.func.functional_call + autograd.functional.hessian)."""
+    named = {name: p for name, p in agent.named_parameters() if not name.startswith("critic.")}
+    names, shapes = list(named), [p.shape for p in named.values()]
+    sizes = [p.numel() for p in named.values()]
+    theta = torch.cat([p.detach().reshape(-1) for p in named.values()])
+    with torch.no_grad():
+        old_dist = agent.distribution(obs)
+
+    class DistributionOf(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.agent = agent
+
+        def forward(self, x):
+            return self.agent.distribution(x)
+
+    wrapper = DistributionOf()
+
+    def mean_kl_at(flat: torch.Tensor) -> torch.Tensor:
+        pieces = torch.split(flat, sizes)
+        parameters = {f"agent.{n}": piece.view(s) for n, piece, s in zip(names, pieces, shapes, strict=True)}
+        new_dist = torch.func.functional_call(wrapper, parameters, (obs,))
+        return torch.distributions.kl_divergence(old_dist, new_dist).mean()
+
+    return torch.autograd.functional.hessian(mean_kl_at, theta)
+
+
+# --------------------------------------------------------------------------------------
+# Fisher-vector product
+# --------------------------------------------------------------------------------------
+
+
+def test_policy_parameters_are_actor_and_head_only():
+    agent = small_agent("unimodal", {"learn_tau": True})
+    chosen = {id(p) for p in trpo.policy_parameters(agent)}
+    assert id(agent.head.temperature.rho) in chosen
+    assert not chosen & {id(p) for p in agent.critic.parameters()}
+    assert chosen == {id(p) for p in (*agent.actor_torso.parameters(), *agent.head.parameters())}
+    gaussian = small_agent("gaussian", {})
+    assert id(gaussian.head.log_std) in {id(p) for p in trpo.policy_parameters(gaussian)}
+
+
+@pytest.mark.parametrize("case", DISCRETE_CASES, ids=case_id)
+def test_fvp_equals_enumerated_fisher_for_discrete_heads(case):
+    """F = mean_s sum_a pi(a|s) g g^T, g = grad log pi(a|s), by enumeration of all K^D joint actions."""
+    agent = small_agent(*case)
+    obs, parameters = observations(), trpo.policy_parameters(agent)
+    num_bins = agent.head.num_bins
+    size = sum(p.numel() for p in parameters)
+    fisher = torch.zeros(size, size, dtype=torch.float64)
+    for s in range(BATCH):
+        for joint in itertools.product(range(num_bins), repeat=ACTION_DIM):
+            log_prob = agent.distribution(obs[s : s + 1]).log_prob(torch.tensor([joint], dtype=torch.float64))[0]
+            score = flat_gradient(log_prob, parameters)
+            fisher += log_prob.exp().detach() * torch.outer(score, score)
+    fisher /= BATCH
+    assert fisher.abs().max() > 1e-3  # not a vacuous comparison
+    torch.testing.assert_close(fvp_matrix(agent, obs), fisher, rtol=1e-7, atol=1e-9)
+
+
+@pytest.mark.parametrize("case", HEAD_CASES, ids=case_id)
+def test_fvp_equals_autograd_hessian_of_mean_kl(case):
+    agent = small_agent(*case)
+    obs = observations()
+    hessian = kl_hessian(agent, obs)
+    assert hessian.abs().max() > 1e-3
+    torch.testing.assert_close(fvp_matrix(agent, obs), hessian, rtol=1e-7, atol=1e-9)
+
+
+@pytest.mark.parametrize("case", CONTINUOUS_CASES, ids=case_id)
+def test_fvp_equals_closed_form_fisher_for_continuous_heads(case):
+    """F = mean_s J^T I J, with J the Jacobian of the distribution's parameters in the network
+    parameters and I their closed-form Fisher information: diag(1/sigma^2, 2) in (mean, log-std)
+    per dimension for a Gaussian; the trigamma matrix in (alpha, beta) for a Beta."""
+    agent = small_agent(*case)
+    obs, parameters = observations(), trpo.policy_parameters(agent)
+    size = sum(p.numel() for p in parameters)
+    fisher = torch.zeros(size, size, dtype=torch.float64)
+    for s in range(BATCH):
+        base = agent.distribution(obs[s : s + 1]).base_dist
+        for i in range(ACTION_DIM):
+            if case[0] == "beta":
+                alpha, beta = base.concentration1[0, i], base.concentration0[0, i]
+                coordinates = [alpha, beta]
+                t_a, t_b, t_ab = (torch.polygamma(1, x.detach()) for x in (alpha, beta, alpha + beta))
+                information = torch.stack([torch.stack([t_a - t_ab, -t_ab]), torch.stack([-t_ab, t_b - t_ab])])
+            else:
+                log_std = base.scale[0, i].log()
+                coordinates = [base.loc[0, i], log_std]
+                information = torch.diag(torch.stack([(-2 * log_std.detach()).exp(), torch.tensor(2.0).double()]))
+            jacobian = torch.stack([flat_gradient(c, parameters) for c in coordinates])
+            fisher += jacobian.T @ information @ jacobian
+    fisher /= BATCH
+    torch.testing.assert_close(fvp_matrix(agent, obs), fisher, rtol=1e-7, atol=1e-9)
+
+
+def test_fvp_adds_damping():
+    agent, obs = small_agent("gaussian", {}), observations()
+    with torch.no_grad():
+        old_dist = agent.distribution(obs)
+    vector = torch.randn(sum(p.numel() for p in trpo.policy_parameters(agent)), dtype=torch.float64)
+    plain = trpo.fisher_vector_product(agent, obs, old_dist, damping=0.0)(vector)
+    damped = trpo.fisher_vector_product(agent, obs, old_dist, damping=0.1)(vector)
+    torch.testing.assert_close(damped, plain + 0.1 * vector)
+
+
+# --------------------------------------------------------------------------------------
+# Conjugate gradient
+# --------------------------------------------------------------------------------------
+
+
+def random_spd(size: int, eigenvalues: torch.Tensor, seed: int = 0) -> torch.Tensor:
+    generator = torch.Generator().manual_seed(seed)
+    q, _ = torch.linalg.qr(torch.randn(size, size, generator=generator, dtype=torch.float64))
+    return q @ torch.diag(eigenvalues) @ q.T
+
+
+def test_conjugate_gradient_solves_spd_system():
+    size = 12
+    matrix = random_spd(size, torch.linspace(0.5, 5.0, size, dtype=torch.float64))
+    b = torch.randn(size, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    x, residual = trpo.conjugate_gradient(lambda v: matrix @ v, b, iterations=size, residual_tolerance=1e-28)
+    torch.testing.assert_close(x, torch.linalg.solve(matrix, b), rtol=1e-9, atol=1e-10)
+    assert residual < 1e-9
+    assert residual == pytest.approx((b - matrix @ x).norm().item(), abs=1e-9)
+
+
+def test_conjugate_gradient_is_exact_after_as_many_steps_as_distinct_eigenvalues():
+    """In exact arithmetic CG terminates in at most (number of distinct eigenvalues) steps:
+    so 10 iterations (the default) solve a 50 x 50 system with 4 distinct eigenvalues."""
+    eigenvalues = torch.tensor([1.0, 2.0, 3.0, 7.0], dtype=torch.float64).repeat_interleave(
+        torch.tensor([20, 10, 15, 5])
+    )
+    matrix = random_spd(50, eigenvalues, seed=1)
+    b = torch.randn(50, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    x, residual = trpo.conjugate_gradient(lambda v: matrix @ v, b, iterations=10)
+    torch.testing.assert_close(x, torch.linalg.solve(matrix, b), rtol=1e-6, atol=1e-8)
+    assert residual < 1e-4
+
+
+def test_conjugate_gradient_error_decreases_in_the_matrix_norm():
+    """CG minimizes |x_k - x*|_A over a growing Krylov space, so that error falls monotonically
+    with the iteration count (the residual norm itself need not)."""
+    size = 30
+    matrix = random_spd(size, torch.logspace(-1, 1, size, dtype=torch.float64))
+    b = torch.ones(size, dtype=torch.float64)
+    solution = torch.linalg.solve(matrix, b)
+
+    def error(iterations: int) -> float:
+        difference = trpo.conjugate_gradient(lambda v: matrix @ v, b, iterations)[0] - solution
+        return (difference @ matrix @ difference).sqrt().item()
+
+    errors = [error(k) for k in (0, 1, 3, 5, 10)]
+    assert all(later < earlier for earlier, later in itertools.pairwise(errors)), errors
+
+
+# --------------------------------------------------------------------------------------
+# Line search
+# --------------------------------------------------------------------------------------
+
+
+def line_search_problem(policy: str = "gaussian", extra: dict | None = None):
+    """A small agent, a batch with samples and advantages, and the natural-gradient step
+    scaled to max_kl, as train() builds them."""
+    agent = small_agent(policy, extra or {})
+    obs = torch.randn(64, OBS_DIM, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    with torch.no_grad():
+        old_dist = agent.distribution(obs)
+        samples = old_dist.sample()
+        old_logprobs = old_dist.log_prob(samples)
+    advantages = torch.randn(64, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+    parameters = trpo.policy_parameters(agent)
+    gradient = flat_gradient(trpo.surrogate(agent, obs, samples, old_logprobs, advantages), parameters)
+    product = trpo.fisher_vector_product(agent, obs, old_dist, damping=0.1)
+    direction, _ = trpo.conjugate_gradient(product, gradient, iterations=10)
+    max_kl = 0.01
+    step = math.sqrt(2 * max_kl / (direction @ product(direction)).item()) * direction
+    measure = trpo.surrogate_and_kl(agent, obs, samples, old_logprobs, advantages, old_dist)
+    return agent, parameters, step, measure, max_kl
+
+
+def snapshot(agent: trpo.Agent) -> dict[str, torch.Tensor]:
+    return {name: value.detach().clone() for name, value in agent.state_dict().items()}
+
+
+def assert_bit_identical(agent: trpo.Agent, before: dict[str, torch.Tensor]) -> None:
+    after = agent.state_dict()
+    assert after.keys() == before.keys()
+    for name, value in before.items():
+        assert torch.equal(after[name], value), name
+
+
+@pytest.mark.parametrize("policy", ["gaussian", "unimodal"])
+def test_line_search_accepts_a_valid_step(policy):
+    agent, parameters, step, measure, max_kl = line_search_problem(policy)
+    before = snapshot(agent)
+    result = trpo.line_search(parameters, step, measure, max_kl)
+    assert result.accepted and 1 <= result.steps <= 10
+    assert 0 < result.kl <= max_kl and result.improvement > 0
+    surrogate_now, kl_now = measure()
+    assert kl_now == pytest.approx(result.kl) and kl_now <= max_kl
+    moved = nn_vector(parameters) - torch.cat([before[n].reshape(-1) for n in policy_names(agent)])
+    torch.testing.assert_close(moved, 0.8 ** (result.steps - 1) * step)
+
+
+def test_line_search_rejects_a_step_that_breaks_the_kl_bound():
+    agent, parameters, step, measure, max_kl = line_search_problem()
+    before = snapshot(agent)
+    huge = 1000.0 * step  # even 0.8^9 of it is far outside the trust region
+    result = trpo.line_search(parameters, huge, measure, max_kl)
+    assert not result.accepted and result.steps == 10 and result.improvement == 0.0
+    assert_bit_identical(agent, before)
+    assert measure()[1] == 0.0  # the old policy is back: KL(old || current) is exactly zero
+
+
+def test_line_search_rejects_a_step_that_lowers_the_surrogate():
+    agent, parameters, step, measure, max_kl = line_search_problem("beta")
+    before = snapshot(agent)
+    result = trpo.line_search(parameters, -step, measure, max_kl)  # inside the bound, but downhill
+    assert not result.accepted
+    assert_bit_identical(agent, before)
+
+
+def nn_vector(parameters) -> torch.Tensor:
+    return torch.nn.utils.parameters_to_vector(parameters).detach()
+
+
+def policy_names(agent: trpo.Agent) -> list[str]:
+    return [name for name, _ in agent.named_parameters() if not name.startswith("critic.")]
+
+
+# --------------------------------------------------------------------------------------
+# The script, end to end (tiny budgets)
+# --------------------------------------------------------------------------------------
+
+TINY = ("--num-steps", "64", "--total-timesteps", "128", "--final-eval-episodes", "2", "--critic-minibatch-size", "32")
+EXPECTED_TAGS = {
+    "charts/episodic_return",
+    "charts/SPS",
+    "losses/value_loss",
+    "losses/policy_loss",
+    "losses/entropy",
+    "losses/explained_variance",
+    "eval/episodic_return",
+    "trpo/surrogate_improvement",
+    "trpo/kl",
+    "trpo/line_search_steps",
+    "trpo/line_search_failures",
+    "trpo/cg_residual",
+}
+
+
+def cli_flags(extra: dict) -> list[str]:
+    flags = []
+    for key, value in extra.items():
+        flag = "--" + key.replace("_", "-")
+        flags += [flag] if value is True else [flag, str(value)]
+    return flags
+
+
+@pytest.mark.parametrize("case", HEAD_CASES, ids=case_id)
+def test_every_head_runs_a_tiny_budget_on_hopper(case, tmp_path):
+    policy, extra = case
+    run_script(
+        "trpo_unimodal.py", "--env-id", "Hopper-v4", "--policy", policy, *cli_flags(extra), *TINY,
+        "--output-dir", str(tmp_path), "--run-name", "run",
+    )  # fmt: skip
+    run_dir = tmp_path / "run"
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["algorithm"] == "trpo" and summary["global_step"] == 128
+    assert summary["args"]["policy"] == policy and len(summary["final_eval_returns"]) == 2
+    assert np.isfinite(summary["final_eval_mean"])
+    tags = tensorboard_tags(run_dir)
+    assert EXPECTED_TAGS <= tags, EXPECTED_TAGS - tags
+    assert any(tag.startswith("head/") for tag in tags)
+
+
+def test_checkpoint_resume_and_evaluation(tmp_path):
+    common = ("--env-id", "Hopper-v4", "--policy", "unimodal", "--num-steps", "64", "--final-eval-episodes", "1")
+    run_script("trpo_unimodal.py", *common, "--total-timesteps", "128", "--save-model",
+               "--output-dir", str(tmp_path), "--run-name", "run")  # fmt: skip
+    checkpoint_path = tmp_path / "run" / "checkpoint.pt"
+    checkpoint = torch.load(checkpoint_path, weights_only=False)
+    assert checkpoint["algorithm"] == "trpo" and checkpoint["iteration"] == 2
+    resumed = run_script(
+        "trpo_unimodal.py", *common, "--total-timesteps", "192", "--save-model", "--resume", str(checkpoint_path)
+    )
+    assert "resumed from" in resumed.stdout
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["global_step"] == 192
+    evaluated = run_script("trpo_unimodal.py", "--eval-checkpoint", str(checkpoint_path), "--final-eval-episodes", "1")
+    assert "Hopper-v4 unimodal after 192 steps" in evaluated.stdout
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (("--max-kl", "0"), "--max-kl must be positive"),
+        (("--line-search-shrink", "1.5"), "--line-search-shrink"),
+        (("--cg-iters", "0"), "--cg-iters"),
+        (("--critic-minibatch-size", "100000"), "--critic-minibatch-size"),
+        (("--total-timesteps", "10"), "below one rollout"),
+        (("--policy", "gaussian", "--tau", "2"), "--tau applies"),
+        (("--env-id", "NoSuchEnv-v0"), "cannot make environment"),
+        (("--env-id", "CartPole-v1"), "Discrete action space"),
+        (("--eval-checkpoint", "missing.pt"), "does not exist"),
+    ],
+)
+def test_bad_input_gives_one_line_error(flags, message, tmp_path):
+    result = run_script("trpo_unimodal.py", *flags, "--output-dir", str(tmp_path), check=False, timeout=120)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], result.stderr
+
+
+def test_ppo_checkpoint_is_refused(tmp_path):
+    path = tmp_path / "ppo.pt"
+    torch.save({"algorithm": "ppo", "args": {}}, path)
+    result = run_script("trpo_unimodal.py", "--eval-checkpoint", str(path), check=False, timeout=120)
+    assert result.returncode == 2 and "not a checkpoint of trpo_unimodal.py" in result.stderr
+
+
+# --------------------------------------------------------------------------------------
+# Learning (minutes)
+# --------------------------------------------------------------------------------------
+
+# 1024 steps per update (OpenAI baselines' TRPO default for MuJoCo) instead of the default 2048: twice
+# the policy steps in the same budget. With 2048 the unimodal head's deterministic evaluation
+# still swung between about 100 and 1000 late in the run; with 1024 both heads hold 1000
+# from about 40k steps on (seed 1).
+LEARNING = ("--env-id", "InvertedPendulum-v4", "--total-timesteps", "100000", "--num-steps", "1024", "--seed", "1")
+
+
+@pytest.mark.learning
+@pytest.mark.parametrize("policy", ["unimodal", "gaussian"])
+def test_inverted_pendulum_is_learned_within_100k_steps(policy, tmp_path):
+    run_script(
+        "trpo_unimodal.py", "--policy", policy, *LEARNING, "--eval-every", "0",
+        "--output-dir", str(tmp_path), "--run-name", "run", timeout=1200,
+    )  # fmt: skip
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["final_eval_mean"] >= 500, summary["final_eval_returns"]
