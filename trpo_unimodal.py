@@ -70,7 +70,8 @@ class Args:
     num_bins: int = 11
     """K, bins per action dimension (gibbs, ordinal, unimodal)"""
     tau: float | None = None
-    """softmax temperature (default: 2.5 for unimodal as in the paper, 1.5 for gibbs)"""
+    """softmax temperature (default: 2.5 for unimodal as in the paper, 1.5 for gibbs; with
+    --learn-tau the start value, by default the middle of the bounds when 1.5 or 2.5 is not inside)"""
     learn_tau: bool = False
     """learn one temperature per action dimension, kept smoothly inside [tau-min, tau-max]"""
     tau_min: float = 1.5
@@ -154,10 +155,16 @@ class UsageError(Exception):
 
 
 def resolved_tau(args) -> float | None:
-    """The temperature the head uses: --tau, or the paper's default for the head."""
+    """The temperature the head uses (the start value of a learned one): --tau, or the paper's
+    default for the head; a learned tau whose default is not inside its bounds starts midway."""
     if args.policy not in DEFAULT_TAU:
         return None
-    return DEFAULT_TAU[args.policy] if args.tau is None else args.tau
+    if args.tau is not None:
+        return args.tau
+    tau = DEFAULT_TAU[args.policy]
+    if args.learn_tau and not args.tau_min < tau < args.tau_max:
+        return (args.tau_min + args.tau_max) / 2  # gibbs' 1.5 sits on the paper's lower bound
+    return tau
 
 
 def check_policy_args(args) -> None:
@@ -764,6 +771,26 @@ def evaluate_checkpoint(args) -> None:
     )
 
 
+def run_cli(args_class, train) -> None:
+    """Parse the command line into args_class and train (or only evaluate). Bad input ends with
+    one line and status 2, a non-finite loss with status 1, a second Ctrl-C with status 130."""
+    args = tyro.cli(args_class)
+    try:
+        if args.eval_checkpoint:
+            evaluate_checkpoint(args)
+        else:
+            train(args)
+    except UsageError as error:
+        print(f"error: {error}", file=sys.stderr)
+        sys.exit(2)
+    except NonFiniteError as error:
+        print(f"error: {error}; stopped, any earlier checkpoint is kept unchanged", file=sys.stderr)
+        sys.exit(1)
+    except KeyboardInterrupt:  # the second Ctrl-C: stop now, without saving
+        print("stopped without saving", file=sys.stderr)
+        sys.exit(130)
+
+
 # ============================== end of run bookkeeping ================================
 
 
@@ -1168,18 +1195,7 @@ def train(args: Args) -> dict:
 
 
 def main() -> None:
-    args = tyro.cli(Args)
-    try:
-        if args.eval_checkpoint:
-            evaluate_checkpoint(args)
-        else:
-            train(args)
-    except UsageError as error:
-        print(f"error: {error}", file=sys.stderr)
-        sys.exit(2)
-    except NonFiniteError as error:
-        print(f"error: {error}; stopped, any earlier checkpoint is kept unchanged", file=sys.stderr)
-        sys.exit(1)
+    run_cli(Args, train)
 
 
 if __name__ == "__main__":

@@ -280,3 +280,10 @@ def test_bad_head_settings_are_rejected(overrides, message):
         setattr(args, key, value)
     with pytest.raises(ppo.UsageError, match=message):
         ppo.Agent(OBS_DIM, ACTION_DIM, args)
+
+
+def test_learned_gibbs_tau_starts_midway_when_its_default_is_on_the_bound():
+    args = head_args("gibbs", learn_tau=True, tau=None)
+    args.tau = None  # head_args picks 2.0 for this case; here the default rule is under test
+    agent = ppo.Agent(OBS_DIM, ACTION_DIM, args)
+    torch.testing.assert_close(agent.head.temperature(), torch.full((ACTION_DIM,), 2.25))

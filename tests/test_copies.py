@@ -1,0 +1,54 @@
+"""The copied blocks are identical in every script, as text and in behaviour.
+
+Each script stands alone, so the policy heads (with Agent) and the run bookkeeping block are
+copied into each one; ppo_unimodal.py holds the reference copy, and
+`python tools/sync_copies.py` updates the others after an edit there.
+"""
+
+import importlib
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+from tools.sync_copies import COPIES, REFERENCE, block
+
+HEAD_SCRIPTS = COPIES["policy heads"]
+TRAINING_SCRIPTS = COPIES["run bookkeeping"]
+
+
+@pytest.mark.parametrize("module", HEAD_SCRIPTS)
+def test_policy_heads_are_identical_text(module):
+    assert block(module, "policy heads") == block(REFERENCE, "policy heads")
+
+
+@pytest.mark.parametrize("module", TRAINING_SCRIPTS)
+def test_run_bookkeeping_is_identical_text(module):
+    assert block(module, "run bookkeeping") == block(REFERENCE, "run bookkeeping")
+
+
+CONFIGS = [(policy, "poisson", False) for policy in ("gaussian", "gaussian-tanh", "beta", "gibbs", "ordinal")]
+CONFIGS += [("unimodal", variant, False) for variant in ("poisson", "paper", "released")] + [
+    ("unimodal", "poisson", True)
+]
+
+
+@pytest.mark.parametrize("module", HEAD_SCRIPTS)
+@pytest.mark.parametrize(("policy", "variant", "learn_tau"), CONFIGS)
+def test_heads_behave_identically(module, policy, variant, learn_tau):
+    """Same weights and inputs give the same probabilities, log-probabilities and entropies."""
+    args = SimpleNamespace(policy=policy, num_bins=7, tau=None, learn_tau=learn_tau, tau_min=1.5, tau_max=3.0,
+                           unimodal_variant=variant, hidden_size=16, value_hidden_size=16)  # fmt: skip
+    reference, other = importlib.import_module(REFERENCE), importlib.import_module(module)
+    torch.manual_seed(0)
+    reference_agent = reference.Agent(5, 2, args)
+    other_agent = other.Agent(5, 2, args)
+    other_agent.load_state_dict(reference_agent.state_dict())
+    obs = torch.randn(8, 5, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        p, q = reference_agent.distribution(obs), other_agent.distribution(obs)
+        sample = p.sample()
+        assert torch.equal(p.log_prob(sample), q.log_prob(sample))
+        assert torch.equal(p.entropy(), q.entropy())
+        assert torch.equal(reference_agent.deterministic_action(obs), other_agent.deterministic_action(obs))
+        assert torch.equal(reference_agent.value(obs), other_agent.value(obs))
