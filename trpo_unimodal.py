@@ -771,6 +771,218 @@ def evaluate_checkpoint(args) -> None:
     )
 
 
+@dataclass
+class Batch:
+    """One rollout, flattened over (step, environment), with its advantages and returns."""
+
+    obs: torch.Tensor
+    samples: torch.Tensor
+    logprobs: torch.Tensor
+    values: torch.Tensor
+    advantages: torch.Tensor
+    returns: torch.Tensor
+
+
+class TrainingRun:
+    """What every algorithm's training loop shares: seeding, environments, the agent,
+    normalization, rollouts with GAE, logging, evaluation, checkpoints, Ctrl-C and the summary.
+    An algorithm builds its optimizer(s) from run.agent, tells the run how to save and load
+    them (checkpoint_with), then for each iteration: collect_rollout, advantages, its own update,
+    end_iteration; and finally finish."""
+
+    def __init__(self, args):
+        self.args = args
+        torch.set_num_threads(args.torch_threads)
+        self.device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+        self.batch_size = args.num_envs * args.num_steps
+        self.num_iterations = args.total_timesteps // self.batch_size
+        self.saved = load_checkpoint(args.resume, args) if args.resume else None
+        random.seed(args.seed)
+        np.random.seed(args.seed)
+        torch.manual_seed(args.seed)
+
+        self.envs, self.eval_env = make_vector_env(args), make_env(args.env_id)
+        self.obs_dim = self.envs.single_observation_space.shape[0]
+        self.action_dim = self.envs.single_action_space.shape[0]
+        self.agent = Agent(self.obs_dim, self.action_dim, args).to(self.device)
+        self.normalizer = Normalizer(self.obs_dim, args.num_envs, args.gamma)
+        self.episodes = EpisodeTracker(args.num_envs)
+        raw_obs, _ = self.envs.reset(seed=args.seed)
+        self.next_obs = self.as_tensor(self.normalizer.observation(raw_obs, update=True))
+        self.iteration, self.global_step, self.train_seconds, self.last_eval = 0, 0, 0.0, None
+
+        # Rollout storage. Samples are stored as float (bin indices are exact in float32).
+        steps, envs = args.num_steps, args.num_envs
+        self.obs = torch.zeros((steps, envs, self.obs_dim), device=self.device)
+        self.samples = torch.zeros((steps, envs, self.action_dim), device=self.device)
+        self.logprobs, self.rewards, self.episode_ends, self.values = (
+            torch.zeros((steps, envs), device=self.device) for _ in range(4)
+        )
+        self.batch = None
+
+    def as_tensor(self, array: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(array, dtype=torch.float32, device=self.device)
+
+    def checkpoint_with(self, save_state, load_state) -> None:
+        """save_state() -> dict and load_state(dict): the algorithm's own part of a checkpoint.
+        With --resume, everything is restored here, the algorithm's part through load_state.
+        Then the log folder opens."""
+        self.save_algorithm_state = save_state
+        args, saved = self.args, self.saved
+        if saved is not None:
+            self.agent.load_state_dict(saved["agent"])
+            load_state(saved["algorithm_state"])
+            self.normalizer.load_state_dict(saved["normalizer"])
+            self.episodes.load_state_dict(saved["episodes"])
+            for env, state in zip(self.envs.envs, saved["env_states"], strict=True):
+                load_env_state(env, state)
+            self.next_obs = saved["next_obs"].to(self.device)
+            load_rng_state(saved["rng"])
+            self.iteration, self.global_step = saved["iteration"], saved["global_step"]
+            self.train_seconds, self.last_eval = saved["train_seconds"], saved["last_eval"]
+            print(f"resumed from {args.resume} at iteration {self.iteration} (step {self.global_step})")
+        resumed_in_place = args.resume and not args.run_name
+        self.run_dir = os.path.dirname(os.path.abspath(args.resume)) if resumed_in_place else run_directory(args)
+        self.checkpoint_path = os.path.join(self.run_dir, "checkpoint.pt")
+        from torch.utils.tensorboard import SummaryWriter  # imported here: importing the heads stays light
+
+        self.writer = SummaryWriter(self.run_dir)
+        table = "\n".join(f"|{key}|{value}|" for key, value in asdict(args).items())
+        self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
+        self.interrupt = InterruptFlag()
+        self.wall_start = time.time()
+
+    def state(self) -> dict:
+        return {
+            "algorithm": ALGORITHM,
+            "args": asdict(self.args),
+            "agent": self.agent.state_dict(),
+            "algorithm_state": self.save_algorithm_state(),
+            "normalizer": self.normalizer.state_dict(),
+            "episodes": self.episodes.state_dict(),
+            "env_states": [env_state(env) for env in self.envs.envs],
+            "next_obs": self.next_obs.cpu(),
+            "rng": rng_state(),
+            "iteration": self.iteration,
+            "global_step": self.global_step,
+            "train_seconds": self.train_seconds,
+            "last_eval": self.last_eval,
+        }
+
+    def iterations(self):
+        """The iteration numbers still to run; the time between one and the next counts as training."""
+        for iteration in range(self.iteration + 1, self.num_iterations + 1):
+            self.iteration, self.iteration_start = iteration, time.time()
+            yield iteration
+
+    def collect_rollout(self) -> None:
+        """num_steps steps of every environment with actions sampled from the current policy."""
+        agent, normalizer, args = self.agent, self.normalizer, self.args
+        for step in range(args.num_steps):
+            self.global_step += args.num_envs
+            self.obs[step] = self.next_obs
+            with torch.no_grad():
+                dist = agent.distribution(self.next_obs)
+                sample = dist.sample()
+                self.logprobs[step] = dist.log_prob(sample)
+                self.values[step] = agent.value(self.next_obs)
+            self.samples[step] = sample
+            raw_obs, reward, terminated, truncated, infos = self.envs.step(agent.to_unit_action(sample).cpu().numpy())
+            episode_end = terminated | truncated
+            for episode_return, episode_length in self.episodes.step(reward, episode_end):
+                self.writer.add_scalar("charts/episodic_return", episode_return, self.global_step)
+                self.writer.add_scalar("charts/episodic_length", episode_length, self.global_step)
+            scaled_reward = normalizer.reward(reward, episode_end)
+            self.next_obs = self.as_tensor(normalizer.observation(raw_obs, update=True))
+            # A time limit is not a terminal state: bootstrap with the value of the final
+            # observation, r + gamma V(s_T), and cut the advantage chain there as for any end.
+            truncated_only = truncated & ~terminated
+            if truncated_only.any():
+                final_obs = np.stack([infos["final_obs"][i] for i in np.flatnonzero(truncated_only)])
+                final_obs = self.as_tensor(normalizer.observation(final_obs, update=False))
+                with torch.no_grad():
+                    scaled_reward[truncated_only] += args.gamma * agent.value(final_obs).cpu().numpy()
+            self.rewards[step] = self.as_tensor(scaled_reward)
+            self.episode_ends[step] = self.as_tensor(episode_end)
+
+    def advantages(self, gae_lambda: float) -> Batch:
+        """Generalized advantage estimation (Schulman et al. 2016). With SAME_STEP autoreset the
+        value after an episode end belongs to the next episode, so it is masked out, never mixed in."""
+        gamma = self.args.gamma
+        with torch.no_grad():
+            following_value = self.agent.value(self.next_obs)
+            advantages = torch.zeros_like(self.rewards)
+            last_advantage = torch.zeros(self.args.num_envs, device=self.device)
+            for t in reversed(range(self.args.num_steps)):
+                not_end = 1.0 - self.episode_ends[t]
+                delta = self.rewards[t] + gamma * following_value * not_end - self.values[t]
+                last_advantage = delta + gamma * gae_lambda * not_end * last_advantage
+                advantages[t], following_value = last_advantage, self.values[t]
+        self.batch = Batch(
+            obs=self.obs.reshape(self.batch_size, self.obs_dim),
+            samples=self.samples.reshape(self.batch_size, self.action_dim),
+            logprobs=self.logprobs.reshape(-1),
+            values=self.values.reshape(-1),
+            advantages=advantages.reshape(-1),
+            returns=(advantages + self.values).reshape(-1),
+        )
+        return self.batch
+
+    def end_iteration(self, scalars: dict[str, float]) -> None:
+        """Log the algorithm's scalars and the shared ones, evaluate every --eval-every
+        iterations, print the progress line, and checkpoint (or stop, after a Ctrl-C)."""
+        args, batch, writer, step = self.args, self.batch, self.writer, self.global_step
+        with torch.no_grad():
+            diagnostics = self.agent.diagnostics(batch.obs)
+        self.train_seconds += time.time() - self.iteration_start
+        steps_per_second = step / max(self.train_seconds, 1e-9)
+        return_variance = batch.returns.var()
+        unexplained = (batch.returns - batch.values).var() / return_variance if return_variance > 0 else float("nan")
+        scalars = scalars | {"charts/SPS": steps_per_second, "losses/explained_variance": 1.0 - float(unexplained)}
+        for name, value in (scalars | {f"head/{name}": value for name, value in diagnostics.items()}).items():
+            writer.add_scalar(name, value, step)
+        if args.eval_every > 0 and self.iteration % args.eval_every == 0 and self.iteration < self.num_iterations:
+            self.last_eval = float(np.mean(self.evaluate(args.eval_episodes)))
+            writer.add_scalar("eval/episodic_return", self.last_eval, step)
+        eta = (self.num_iterations - self.iteration) * self.batch_size / steps_per_second
+        recent = self.episodes.recent
+        print(progress_line(self.iteration, self.num_iterations, step, recent, self.last_eval, steps_per_second, eta), flush=True)  # fmt: skip
+        if self.interrupt.requested:
+            save_checkpoint(self.checkpoint_path, self.state())
+            print(f"saved {self.checkpoint_path}; continue with --resume {self.checkpoint_path}")
+            self.close()
+            sys.exit(130)
+        if args.save_model and self.iteration % args.save_every == 0:
+            save_checkpoint(self.checkpoint_path, self.state())
+
+    def evaluate(self, episodes: int) -> list[float]:
+        return evaluate(self.agent, self.normalizer, self.eval_env, episodes, self.args.seed, self.device)
+
+    def finish(self) -> dict:
+        """The final deterministic evaluation, the last checkpoint, an optional video, summary.json."""
+        args = self.args
+        returns = self.evaluate(args.final_eval_episodes)
+        self.writer.add_scalar("eval/episodic_return", float(np.mean(returns)), self.global_step)
+        if args.save_model:
+            save_checkpoint(self.checkpoint_path, self.state())
+        if args.capture_video:
+            record_video(self.agent, self.normalizer, args, self.run_dir, self.device)
+        wall_seconds = time.time() - self.wall_start
+        summary = write_summary(self.run_dir, args, returns, self.global_step, self.train_seconds, wall_seconds)
+        print(
+            f"final deterministic evaluation: {summary['final_eval_mean']:.1f} +- {summary['final_eval_std']:.1f} "
+            f"over {len(returns)} episodes; {summary['steps_per_second']:.0f} steps/s; run folder {self.run_dir}"
+        )
+        self.close()
+        return summary
+
+    def close(self) -> None:
+        self.writer.close()
+        self.envs.close()
+        self.eval_env.close()
+        self.interrupt.restore()
+
+
 def run_cli(args_class, train) -> None:
     """Parse the command line into args_class and train (or only evaluate). Bad input ends with
     one line and status 2, a non-finite loss with status 1, a second Ctrl-C with status 130."""
@@ -958,149 +1170,38 @@ def check_trpo_args(args: Args) -> None:
 def train(args: Args) -> dict:
     check_policy_args(args)
     check_trpo_args(args)
-    torch.set_num_threads(args.torch_threads)
-    device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
-    batch_size = args.num_envs * args.num_steps
-    num_iterations = args.total_timesteps // batch_size
-
-    checkpoint = load_checkpoint(args.resume, args) if args.resume else None
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-
-    envs = make_vector_env(args)
-    eval_env = make_env(args.env_id)
-    obs_dim, action_dim = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
-    agent = Agent(obs_dim, action_dim, args).to(device)
+    run = TrainingRun(args)
+    agent, batch_size = run.agent, run.batch_size
     actor_parameters = policy_parameters(agent)
     # Only the critic has an optimizer: the policy moves by the natural-gradient step alone.
     critic_optimizer = torch.optim.Adam(agent.critic.parameters(), lr=args.critic_learning_rate, foreach=True)
-    normalizer = Normalizer(obs_dim, args.num_envs, args.gamma)
-    episodes = EpisodeTracker(args.num_envs)
-    raw_obs, _ = envs.reset(seed=args.seed)
-    next_obs = torch.as_tensor(normalizer.observation(raw_obs, update=True), device=device)
-    start_iteration, global_step, train_seconds, last_eval = 0, 0, 0.0, None
-    line_search_failures = 0
+    counters = {"line_search_failures": 0}
 
-    if checkpoint is not None:
-        agent.load_state_dict(checkpoint["agent"])
-        critic_optimizer.load_state_dict(checkpoint["optimizer"])
-        normalizer.load_state_dict(checkpoint["normalizer"])
-        episodes.load_state_dict(checkpoint["episodes"])
-        for env, state in zip(envs.envs, checkpoint["env_states"], strict=True):
-            load_env_state(env, state)
-        next_obs = checkpoint["next_obs"].to(device)
-        load_rng_state(checkpoint["rng"])
-        start_iteration, global_step = checkpoint["iteration"], checkpoint["global_step"]
-        train_seconds, last_eval = checkpoint["train_seconds"], checkpoint["last_eval"]
-        line_search_failures = checkpoint["line_search_failures"]
-        print(f"resumed from {args.resume} at iteration {start_iteration} (step {global_step})")
+    def save_state() -> dict:
+        return {"critic_optimizer": critic_optimizer.state_dict(), **counters}
 
-    run_dir = (
-        os.path.dirname(os.path.abspath(args.resume)) if args.resume and not args.run_name else run_directory(args)
-    )
-    checkpoint_path = os.path.join(run_dir, "checkpoint.pt")
-    from torch.utils.tensorboard import SummaryWriter  # imported here: importing the heads stays light
+    def load_state(state: dict) -> None:
+        critic_optimizer.load_state_dict(state["critic_optimizer"])
+        counters["line_search_failures"] = state["line_search_failures"]
 
-    writer = SummaryWriter(run_dir)
-    writer.add_text(
-        "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items())
-    )
+    run.checkpoint_with(save_state, load_state)
 
-    def current_state(iteration: int) -> dict:
-        return {
-            "algorithm": ALGORITHM,
-            "args": asdict(args),
-            "agent": agent.state_dict(),
-            "optimizer": critic_optimizer.state_dict(),
-            "normalizer": normalizer.state_dict(),
-            "episodes": episodes.state_dict(),
-            "env_states": [env_state(env) for env in envs.envs],
-            "next_obs": next_obs.cpu(),
-            "rng": rng_state(),
-            "iteration": iteration,
-            "global_step": global_step,
-            "train_seconds": train_seconds,
-            "last_eval": last_eval,
-            "line_search_failures": line_search_failures,
-        }
-
-    # Rollout storage. Samples are stored as float (bin indices are exact in float32).
-    obs_buffer = torch.zeros((args.num_steps, args.num_envs, obs_dim), device=device)
-    sample_buffer = torch.zeros((args.num_steps, args.num_envs, action_dim), device=device)
-    logprob_buffer = torch.zeros((args.num_steps, args.num_envs), device=device)
-    reward_buffer = torch.zeros((args.num_steps, args.num_envs), device=device)
-    episode_end_buffer = torch.zeros((args.num_steps, args.num_envs), device=device)
-    value_buffer = torch.zeros((args.num_steps, args.num_envs), device=device)
-
-    interrupt = InterruptFlag()
-    wall_start = time.time()
-    iteration = start_iteration
-    for iteration in range(start_iteration + 1, num_iterations + 1):
-        iteration_start = time.time()
-
-        for step in range(args.num_steps):
-            global_step += args.num_envs
-            obs_buffer[step] = next_obs
-            with torch.no_grad():
-                dist = agent.distribution(next_obs)
-                sample = dist.sample()
-                logprob_buffer[step] = dist.log_prob(sample)
-                value_buffer[step] = agent.value(next_obs)
-            sample_buffer[step] = sample
-            action = agent.to_unit_action(sample).cpu().numpy()
-            raw_obs, reward, terminated, truncated, infos = envs.step(action)
-            episode_end = terminated | truncated
-            for episode_return, episode_length in episodes.step(reward, episode_end):
-                writer.add_scalar("charts/episodic_return", episode_return, global_step)
-                writer.add_scalar("charts/episodic_length", episode_length, global_step)
-            scaled_reward = normalizer.reward(reward, episode_end)
-            next_obs = torch.as_tensor(normalizer.observation(raw_obs, update=True), device=device)
-            # A time limit is not a terminal state: bootstrap with the value of the final
-            # observation, r + gamma V(s_T), and cut the advantage chain there as for any end.
-            truncated_only = truncated & ~terminated
-            if truncated_only.any():
-                final_obs = np.stack([infos["final_obs"][i] for i in np.flatnonzero(truncated_only)])
-                final_obs = torch.as_tensor(normalizer.observation(final_obs, update=False), device=device)
-                with torch.no_grad():
-                    scaled_reward[truncated_only] += args.gamma * agent.value(final_obs).cpu().numpy()
-            reward_buffer[step] = torch.as_tensor(scaled_reward, device=device)
-            episode_end_buffer[step] = torch.as_tensor(episode_end, dtype=torch.float32, device=device)
-
-        # Generalized advantage estimation. With SAME_STEP autoreset the value after an
-        # episode end belongs to the next episode, so it is masked out, never mixed in.
-        with torch.no_grad():
-            next_value = agent.value(next_obs)
-            advantages = torch.zeros_like(reward_buffer)
-            last_advantage = torch.zeros(args.num_envs, device=device)
-            for t in reversed(range(args.num_steps)):
-                following_value = next_value if t == args.num_steps - 1 else value_buffer[t + 1]
-                not_end = 1.0 - episode_end_buffer[t]
-                delta = reward_buffer[t] + args.gamma * following_value * not_end - value_buffer[t]
-                last_advantage = delta + args.gamma * args.gae_lambda * not_end * last_advantage
-                advantages[t] = last_advantage
-            returns = advantages + value_buffer
-
-        b_obs = obs_buffer.reshape(batch_size, obs_dim)
-        b_samples = sample_buffer.reshape(batch_size, action_dim)
-        b_logprobs, b_advantages = logprob_buffer.reshape(-1), advantages.reshape(-1)
-        b_returns, b_values = returns.reshape(-1), value_buffer.reshape(-1)
+    for iteration in run.iterations():
+        run.collect_rollout()
+        batch = run.advantages(args.gae_lambda)
+        advantages = batch.advantages
         if args.norm_adv:  # over the whole rollout: TRPO takes one step on the whole batch
-            b_advantages = (b_advantages - b_advantages.mean()) / (b_advantages.std() + 1e-8)
+            advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
 
         # Policy step, the same for every head: only log_prob and kl_divergence of the head's
         # distribution enter. Natural gradient x = F^-1 g by conjugate gradient, scaled so
         # that the quadratic model of the KL, x^T F x / 2, equals max_kl (Schulman et al. 2015).
         with torch.no_grad():
-            old_dist = agent.distribution(b_obs)
-        gradient = flat_concat(
-            torch.autograd.grad(
-                surrogate(agent, b_obs, b_samples, b_logprobs, b_advantages), actor_parameters, allow_unused=True
-            ),
-            actor_parameters,
-        )
+            old_dist = agent.distribution(batch.obs)
+        objective = surrogate(agent, batch.obs, batch.samples, batch.logprobs, advantages)
+        gradient = flat_concat(torch.autograd.grad(objective, actor_parameters, allow_unused=True), actor_parameters)
         check_finite(iteration, policy_gradient=gradient)
-        fisher_product = fisher_vector_product(agent, b_obs, old_dist, args.cg_damping)
+        fisher_product = fisher_vector_product(agent, batch.obs, old_dist, args.cg_damping)
         direction, cg_residual = conjugate_gradient(fisher_product, gradient, args.cg_iters)
         quadratic_kl = 0.5 * (direction @ fisher_product(direction))
         if quadratic_kl > 0 and torch.isfinite(quadratic_kl):
@@ -1112,20 +1213,20 @@ def train(args: Args) -> dict:
         search = line_search(
             actor_parameters,
             full_step,
-            surrogate_and_kl(agent, b_obs, b_samples, b_logprobs, b_advantages, old_dist),
+            surrogate_and_kl(agent, batch.obs, batch.samples, batch.logprobs, advantages, old_dist),
             args.max_kl,
             args.line_search_shrink,
             args.line_search_max_steps,
         )
-        line_search_failures += not search.accepted
+        counters["line_search_failures"] += not search.accepted
 
         # Critic: a separate regression on the GAE returns (lambda-returns) with Adam.
         for _epoch in range(args.critic_epochs):
-            permutation = torch.randperm(batch_size, device=device)
+            permutation = torch.randperm(batch_size, device=run.device)
             epoch_losses = []
             for start in range(0, batch_size, args.critic_minibatch_size):
                 index = permutation[start : start + args.critic_minibatch_size]
-                value_loss = 0.5 * ((agent.value(b_obs[index]) - b_returns[index]) ** 2).mean()
+                value_loss = 0.5 * ((agent.value(batch.obs[index]) - batch.returns[index]) ** 2).mean()
                 check_finite(iteration, value_loss=value_loss)
                 critic_optimizer.zero_grad()
                 value_loss.backward()
@@ -1133,65 +1234,24 @@ def train(args: Args) -> dict:
                 epoch_losses.append(value_loss.item())
 
         with torch.no_grad():
-            new_dist = agent.distribution(b_obs)
+            new_dist = agent.distribution(batch.obs)
             entropy = new_dist.entropy().mean()
-            policy_loss = -((new_dist.log_prob(b_samples) - b_logprobs).exp() * b_advantages).mean()
+            policy_loss = -((new_dist.log_prob(batch.samples) - batch.logprobs).exp() * advantages).mean()
             check_finite(iteration, policy_loss=policy_loss, entropy=entropy)
-            diagnostics = agent.diagnostics(b_obs)
-        train_seconds += time.time() - iteration_start
-        variance_returns = b_returns.var()
-        explained_variance = (
-            (1 - (b_returns - b_values).var() / variance_returns).item() if variance_returns > 0 else float("nan")
+        run.end_iteration(
+            {
+                "losses/value_loss": float(np.mean(epoch_losses)),
+                "losses/policy_loss": policy_loss.item(),
+                "losses/entropy": entropy.item(),
+                "trpo/surrogate_improvement": search.improvement,
+                "trpo/expected_improvement": expected_improvement,
+                "trpo/kl": search.kl,
+                "trpo/line_search_steps": search.steps,
+                "trpo/line_search_failures": counters["line_search_failures"],
+                "trpo/cg_residual": cg_residual / max(gradient.norm().item(), 1e-12),
+            }
         )
-        steps_per_second = global_step / max(train_seconds, 1e-9)
-        writer.add_scalar("charts/SPS", steps_per_second, global_step)
-        writer.add_scalar("losses/value_loss", float(np.mean(epoch_losses)), global_step)
-        writer.add_scalar("losses/policy_loss", policy_loss.item(), global_step)
-        writer.add_scalar("losses/entropy", entropy.item(), global_step)
-        writer.add_scalar("losses/explained_variance", explained_variance, global_step)
-        writer.add_scalar("trpo/surrogate_improvement", search.improvement, global_step)
-        writer.add_scalar("trpo/expected_improvement", expected_improvement, global_step)
-        writer.add_scalar("trpo/kl", search.kl, global_step)
-        writer.add_scalar("trpo/line_search_steps", search.steps, global_step)
-        writer.add_scalar("trpo/line_search_failures", line_search_failures, global_step)
-        writer.add_scalar("trpo/cg_residual", cg_residual / max(gradient.norm().item(), 1e-12), global_step)
-        for name, value in diagnostics.items():
-            writer.add_scalar(f"head/{name}", value, global_step)
-
-        if args.eval_every > 0 and iteration % args.eval_every == 0 and iteration < num_iterations:
-            last_eval = float(np.mean(evaluate(agent, normalizer, eval_env, args.eval_episodes, args.seed, device)))
-            writer.add_scalar("eval/episodic_return", last_eval, global_step)
-        eta = (num_iterations - iteration) * batch_size / steps_per_second
-        print(
-            progress_line(iteration, num_iterations, global_step, episodes.recent, last_eval, steps_per_second, eta),
-            flush=True,
-        )
-
-        if interrupt.requested:
-            save_checkpoint(checkpoint_path, current_state(iteration))
-            print(f"saved {checkpoint_path}; continue with --resume {checkpoint_path}")
-            writer.close()
-            interrupt.restore()
-            sys.exit(130)
-        if args.save_model and iteration % args.save_every == 0:
-            save_checkpoint(checkpoint_path, current_state(iteration))
-
-    final_returns = evaluate(agent, normalizer, eval_env, args.final_eval_episodes, args.seed, device)
-    writer.add_scalar("eval/episodic_return", float(np.mean(final_returns)), global_step)
-    if args.save_model:
-        save_checkpoint(checkpoint_path, current_state(iteration))
-    if args.capture_video:
-        record_video(agent, normalizer, args, run_dir, device)
-    summary = write_summary(run_dir, args, final_returns, global_step, train_seconds, time.time() - wall_start)
-    print(
-        f"final deterministic evaluation: {summary['final_eval_mean']:.1f} +- {summary['final_eval_std']:.1f} "
-        f"over {len(final_returns)} episodes; {summary['steps_per_second']:.0f} steps/s; run folder {run_dir}"
-    )
-    writer.close()
-    envs.close()
-    eval_env.close()
-    interrupt.restore()
-    return summary
+    return run.finish()
 
 
 def main() -> None:

@@ -225,8 +225,8 @@ def test_resume_continues_exactly(tmp_path):
     for key in a["agent"]:
         assert torch.equal(a["agent"][key], b["agent"][key]), key
     for part in ("actor", "critic"):
-        assert a["optimizer"][part]["lr"] == b["optimizer"][part]["lr"]
-        for x, y in zip(a["optimizer"][part]["factor_g"], b["optimizer"][part]["factor_g"], strict=True):
+        assert a["algorithm_state"][part]["lr"] == b["algorithm_state"][part]["lr"]
+        for x, y in zip(a["algorithm_state"][part]["factor_g"], b["algorithm_state"][part]["factor_g"], strict=True):
             assert torch.equal(x, y)
 
 
@@ -243,7 +243,7 @@ def test_ctrl_c_saves_a_checkpoint_that_resumes(tmp_path):
     checkpoint = tmp_path / "runs" / "stopped" / "checkpoint.pt"
     assert checkpoint.is_file() and f"--resume {checkpoint}" in stdout
     state = torch.load(checkpoint, weights_only=False)
-    assert state["algorithm"] == "acktr" and state["optimizer"]["actor"]["factor_a"][0] is not None
+    assert state["algorithm"] == "acktr" and state["algorithm_state"]["actor"]["factor_a"][0] is not None
 
 
 @pytest.mark.parametrize(

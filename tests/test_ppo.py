@@ -101,7 +101,7 @@ def test_interrupted_and_resumed_run_matches_uninterrupted(tmp_path):
 
     whole, split = load_state(tmp_path / "whole" / "checkpoint.pt"), load_state(checkpoint)
     assert whole["global_step"] == split["global_step"] == 4096
-    for part in ("agent", "optimizer"):
+    for part in ("agent", "algorithm_state"):
         whole_tensors, split_tensors = list(_tensors(whole[part])), list(_tensors(split[part]))
         assert len(whole_tensors) == len(split_tensors)
         assert all(torch.equal(x, y) for x, y in zip(whole_tensors, split_tensors, strict=True)), part
