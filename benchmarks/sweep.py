@@ -284,7 +284,9 @@ def main() -> None:
         return
     if not args.aggregate_only:
         unique = {cell.run_id: cell for cell in cells}  # a run shared by two groups runs once
-        todo = [cell for cell in unique.values() if not record_path(cell).exists()][: args.max_runs]
+        # seed-major order: a sweep cut short has one seed of every cell before a second of any
+        todo = sorted((cell for cell in unique.values() if not record_path(cell).exists()), key=lambda cell: cell.seed)
+        todo = todo[: args.max_runs]
         print(
             f"{len(cells) - len(todo)} of {len(cells)} runs recorded; starting {len(todo)} with {args.workers} workers"
         )
