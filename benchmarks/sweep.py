@@ -188,7 +188,11 @@ def aggregate(cells: list[Cell]) -> None:
     ]
     for group in dict.fromkeys(cell.group for cell in cells):
         group_cells = [cell for cell in cells if cell.group == group]
-        lines += [f"## {group}", "", "| script | env | head | K | steps | seeds done | final return | steps/s |"]
+        example = (
+            " ".join(group_cells[0].command()[1:]).replace(str(ROOT) + "/", "").replace(str(RUNS), "benchmarks/runs")
+        )
+        lines += [f"## {group}", "", f"Each run, e.g.: `python {example}` (seeds {', '.join(map(str, SEEDS))}).", ""]
+        lines += ["| script | env | head | K | steps | seeds done | final return | steps/s |"]
         lines += ["|---|---|---|---|---|---|---|---|"]
         rows = {}
         for cell in group_cells:
@@ -199,7 +203,9 @@ def aggregate(cells: list[Cell]) -> None:
             done = [records[cell.run_id] for cell in row_cells if cell.run_id in records]
             returns = [record["final_eval_mean"] for record in done]
             speed = [record["steps_per_second"] for record in done]
-            result = f"{np.mean(returns):.0f} +- {np.std(returns):.0f}" if returns else "-"
+            result = f"{np.mean(returns):.0f} +- {np.std(returns):.0f}" if len(returns) > 1 else "-"
+            if len(returns) == 1:
+                result = f"{returns[0]:.0f} (one seed)"
             rate = f"{np.mean(speed):.0f}" if speed else "-"
             k = num_bins if label.split()[0] in ("gibbs", "ordinal", "unimodal") else "-"
             lines.append(
