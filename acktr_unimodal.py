@@ -797,6 +797,15 @@ class Batch:
     returns: torch.Tensor
 
 
+def check_rollout_args(args) -> None:
+    if args.num_envs < 1 or args.num_steps < 1:
+        raise UsageError("--num-envs and --num-steps must be at least 1")
+    if args.total_timesteps < args.num_envs * args.num_steps:
+        raise UsageError(
+            f"--total-timesteps ({args.total_timesteps}) is below one rollout ({args.num_envs * args.num_steps} steps)"
+        )
+
+
 class TrainingRun:
     """What every algorithm's training loop shares: seeding, environments, the agent,
     normalization, rollouts with GAE, logging, evaluation, checkpoints, Ctrl-C and the summary.
@@ -805,6 +814,8 @@ class TrainingRun:
     end_iteration; and finally finish."""
 
     def __init__(self, args):
+        check_policy_args(args)
+        check_rollout_args(args)
         self.args = args
         torch.set_num_threads(args.torch_threads)
         self.device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
@@ -1222,11 +1233,6 @@ def actor_modules(agent: Agent) -> list[nn.Module]:
 
 
 def check_acktr_args(args: Args) -> None:
-    batch_size = args.num_envs * args.num_steps
-    if args.num_envs < 1 or args.num_steps < 1:
-        raise UsageError("--num-envs and --num-steps must be at least 1")
-    if args.total_timesteps < batch_size:
-        raise UsageError(f"--total-timesteps ({args.total_timesteps}) is below one rollout ({batch_size} steps)")
     for name in ("learning_rate", "kl_clip", "value_learning_rate", "value_kl_clip", "damping"):
         if not getattr(args, name) > 0:
             raise UsageError(f"--{name.replace('_', '-')} must be positive (got {getattr(args, name)})")
@@ -1250,7 +1256,6 @@ def adapt_step_size(lr: float, measured_kl: float, kl_target: float) -> float:
 
 
 def train(args: Args) -> dict:
-    check_policy_args(args)
     check_acktr_args(args)
     run = TrainingRun(args)
     agent = run.agent

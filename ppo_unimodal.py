@@ -777,6 +777,15 @@ class Batch:
     returns: torch.Tensor
 
 
+def check_rollout_args(args) -> None:
+    if args.num_envs < 1 or args.num_steps < 1:
+        raise UsageError("--num-envs and --num-steps must be at least 1")
+    if args.total_timesteps < args.num_envs * args.num_steps:
+        raise UsageError(
+            f"--total-timesteps ({args.total_timesteps}) is below one rollout ({args.num_envs * args.num_steps} steps)"
+        )
+
+
 class TrainingRun:
     """What every algorithm's training loop shares: seeding, environments, the agent,
     normalization, rollouts with GAE, logging, evaluation, checkpoints, Ctrl-C and the summary.
@@ -785,6 +794,8 @@ class TrainingRun:
     end_iteration; and finally finish."""
 
     def __init__(self, args):
+        check_policy_args(args)
+        check_rollout_args(args)
         self.args = args
         torch.set_num_threads(args.torch_threads)
         self.device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
@@ -1002,16 +1013,11 @@ def run_cli(args_class, train) -> None:
 
 def check_ppo_args(args: Args) -> None:
     batch_size = args.num_envs * args.num_steps
-    if args.num_envs < 1 or args.num_steps < 1:
-        raise UsageError("--num-envs and --num-steps must be at least 1")
-    if args.total_timesteps < batch_size:
-        raise UsageError(f"--total-timesteps ({args.total_timesteps}) is below one rollout ({batch_size} steps)")
     if args.num_minibatches < 1 or batch_size % args.num_minibatches:
         raise UsageError(f"--num-minibatches ({args.num_minibatches}) must divide the rollout size {batch_size}")
 
 
 def train(args: Args) -> dict:
-    check_policy_args(args)
     check_ppo_args(args)
     run = TrainingRun(args)
     agent, batch_size = run.agent, run.batch_size

@@ -783,6 +783,15 @@ class Batch:
     returns: torch.Tensor
 
 
+def check_rollout_args(args) -> None:
+    if args.num_envs < 1 or args.num_steps < 1:
+        raise UsageError("--num-envs and --num-steps must be at least 1")
+    if args.total_timesteps < args.num_envs * args.num_steps:
+        raise UsageError(
+            f"--total-timesteps ({args.total_timesteps}) is below one rollout ({args.num_envs * args.num_steps} steps)"
+        )
+
+
 class TrainingRun:
     """What every algorithm's training loop shares: seeding, environments, the agent,
     normalization, rollouts with GAE, logging, evaluation, checkpoints, Ctrl-C and the summary.
@@ -791,6 +800,8 @@ class TrainingRun:
     end_iteration; and finally finish."""
 
     def __init__(self, args):
+        check_policy_args(args)
+        check_rollout_args(args)
         self.args = args
         torch.set_num_threads(args.torch_threads)
         self.device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
@@ -1142,10 +1153,6 @@ def line_search(
 
 def check_trpo_args(args: Args) -> None:
     batch_size = args.num_envs * args.num_steps
-    if args.num_envs < 1 or args.num_steps < 1:
-        raise UsageError("--num-envs and --num-steps must be at least 1")
-    if args.total_timesteps < batch_size:
-        raise UsageError(f"--total-timesteps ({args.total_timesteps}) is below one rollout ({batch_size} steps)")
     if not args.max_kl > 0:
         raise UsageError(f"--max-kl must be positive (got {args.max_kl})")
     if args.cg_iters < 1:
@@ -1168,7 +1175,6 @@ def check_trpo_args(args: Args) -> None:
 
 
 def train(args: Args) -> dict:
-    check_policy_args(args)
     check_trpo_args(args)
     run = TrainingRun(args)
     agent, batch_size = run.agent, run.batch_size
