@@ -1088,11 +1088,10 @@ def conjugate_gradient(
 
 
 def surrogate(
-    agent: Agent, obs: torch.Tensor, samples: torch.Tensor, old_logprobs: torch.Tensor, advantages: torch.Tensor
+    dist: Distribution, samples: torch.Tensor, old_logprobs: torch.Tensor, advantages: torch.Tensor
 ) -> torch.Tensor:
     """Importance-sampled surrogate objective E[pi(a|s) / pi_old(a|s) * A] (to be maximized)."""
-    ratio = (agent.distribution(obs).log_prob(samples) - old_logprobs).exp()
-    return (ratio * advantages).mean()
+    return ((dist.log_prob(samples) - old_logprobs).exp() * advantages).mean()
 
 
 def surrogate_and_kl(
@@ -1107,8 +1106,7 @@ def surrogate_and_kl(
 
     def measure() -> tuple[float, float]:
         dist = agent.distribution(obs)
-        ratio = (dist.log_prob(samples) - old_logprobs).exp()
-        return (ratio * advantages).mean().item(), kl_divergence(old_dist, dist).mean().item()
+        return surrogate(dist, samples, old_logprobs, advantages).item(), kl_divergence(old_dist, dist).mean().item()
 
     return measure
 
@@ -1204,7 +1202,7 @@ def train(args: Args) -> dict:
         # that the quadratic model of the KL, x^T F x / 2, equals max_kl (Schulman et al. 2015).
         with torch.no_grad():
             old_dist = agent.distribution(batch.obs)
-        objective = surrogate(agent, batch.obs, batch.samples, batch.logprobs, advantages)
+        objective = surrogate(agent.distribution(batch.obs), batch.samples, batch.logprobs, advantages)
         gradient = flat_concat(torch.autograd.grad(objective, actor_parameters, allow_unused=True), actor_parameters)
         check_finite(iteration, policy_gradient=gradient)
         fisher_product = fisher_vector_product(agent, batch.obs, old_dist, args.cg_damping)
@@ -1242,7 +1240,7 @@ def train(args: Args) -> dict:
         with torch.no_grad():
             new_dist = agent.distribution(batch.obs)
             entropy = new_dist.entropy().mean()
-            policy_loss = -((new_dist.log_prob(batch.samples) - batch.logprobs).exp() * advantages).mean()
+            policy_loss = -surrogate(new_dist, batch.samples, batch.logprobs, advantages)
             check_finite(iteration, policy_loss=policy_loss, entropy=entropy)
         run.end_iteration(
             {

@@ -240,7 +240,7 @@ def line_search_problem(policy: str = "gaussian", extra: dict | None = None):
         old_logprobs = old_dist.log_prob(samples)
     advantages = torch.randn(64, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
     parameters = trpo.policy_parameters(agent)
-    gradient = flat_gradient(trpo.surrogate(agent, obs, samples, old_logprobs, advantages), parameters)
+    gradient = flat_gradient(trpo.surrogate(agent.distribution(obs), samples, old_logprobs, advantages), parameters)
     product = trpo.fisher_vector_product(agent, obs, old_dist, damping=0.1)
     direction, _ = trpo.conjugate_gradient(product, gradient, iterations=10)
     max_kl = 0.01
