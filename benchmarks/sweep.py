@@ -184,6 +184,8 @@ def aggregate(cells: list[Cell]) -> None:
     ]
     lines += [
         "Final return: deterministic evaluation (10 episodes) at the end of each run, mean +- std over seeds.",
+        "Steps/s as measured inside the sweep, where --workers runs share the machine (benchmarks/speed.py",
+        "measures speed alone).",
         "",
     ]
     for group in dict.fromkeys(cell.group for cell in cells):
