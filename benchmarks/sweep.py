@@ -3,7 +3,9 @@
 Every finished run leaves a small record, benchmarks/records/<run id>.json (its summary.json
 and a down-sampled learning curve), which is meant to be committed: the sweep skips every run
 whose record exists, so it resumes from what is committed, on any machine, and RESULTS.md is
-regenerated from the records alone.
+regenerated from the records alone. Runs write a checkpoint every 10 iterations: after a
+Ctrl-C (or a kill) the next sweep continues an unfinished run from its checkpoint, when its
+run folder (benchmarks/runs/, not committed) is still there.
 
 Usage:
     python benchmarks/sweep.py --workers 2                 # run what is missing, then aggregate
@@ -73,6 +75,12 @@ class Cell:
             command += ["--unimodal-variant", self.variant]
         if self.learn_tau:
             command += ["--learn-tau"]
+        # a checkpoint every 10 iterations: a sweep stopped with Ctrl-C (or killed) continues
+        # the run where it stopped rather than from step 0; the resumed run is bit-identical
+        command += ["--save-model", "--save-every", "10"]
+        checkpoint = RUNS / self.run_id / "checkpoint.pt"
+        if checkpoint.exists():
+            command += ["--resume", str(checkpoint)]
         return command
 
 
@@ -145,6 +153,8 @@ def run_cell(cell: Cell) -> str:
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "w") as output:
         process = subprocess.run(cell.command(), cwd=ROOT, stdout=output, stderr=subprocess.STDOUT)
+    if process.returncode == 130:
+        return f"stopped {cell.run_id} at its last checkpoint (the next sweep continues it)"
     if process.returncode != 0:
         return f"FAILED {cell.run_id} (exit {process.returncode}, see {log})"
     run_dir = RUNS / cell.run_id
@@ -298,9 +308,18 @@ def main() -> None:
         print(
             f"{len(cells) - len(todo)} of {len(cells)} runs recorded; starting {len(todo)} with {args.workers} workers"
         )
-        with ThreadPoolExecutor(args.workers) as pool:
-            for future in as_completed([pool.submit(run_cell, cell) for cell in todo]):
+        pool = ThreadPoolExecutor(args.workers)
+        futures = [pool.submit(run_cell, cell) for cell in todo]
+        try:
+            for future in as_completed(futures):
                 print(future.result(), flush=True)
+        except KeyboardInterrupt:
+            # Ctrl-C reached the running runs too: each saves its checkpoint at the end of the
+            # iteration and exits; start nothing new, and the next sweep continues them
+            print("stopping: the running runs save a checkpoint; run the sweep again to continue", flush=True)
+            pool.shutdown(wait=True, cancel_futures=True)
+            sys.exit(130)
+        pool.shutdown()
     aggregate(cells)
 
 
