@@ -226,6 +226,11 @@ def aggregate(cells: list[Cell]) -> None:
         lines.append("")
     machines = sorted({record["machine"] for record in records.values()})
     lines += [f"Machines: {'; '.join(machines) or 'none yet'}.", ""]
+    # the reading of the tables is written by hand (benchmarks/reading.md) and copied in as it
+    # is: after new records, read it against the tables again
+    reading = BENCHMARKS / "reading.md"
+    if reading.exists():
+        lines += [reading.read_text().rstrip(), ""]
     (BENCHMARKS / "RESULTS.md").write_text("\n".join(lines))
     print(f"wrote {BENCHMARKS / 'RESULTS.md'} from {len(records)} records")
     plot_curves(cells, records)

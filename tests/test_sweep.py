@@ -1,0 +1,82 @@
+"""benchmarks/sweep.py: the grid the results table promises, its records, resume and aggregation."""
+
+import importlib.util
+import json
+import sys
+from dataclasses import replace
+
+import pytest
+from conftest import ROOT
+
+spec = importlib.util.spec_from_file_location("sweep", ROOT / "benchmarks" / "sweep.py")
+sweep = importlib.util.module_from_spec(spec)
+sys.modules["sweep"] = sweep  # dataclasses look their module up by name
+spec.loader.exec_module(sweep)
+
+
+@pytest.fixture
+def sandbox(tmp_path, monkeypatch):
+    """Point the sweep's folders at a temporary directory."""
+    monkeypatch.setattr(sweep, "BENCHMARKS", tmp_path)
+    monkeypatch.setattr(sweep, "RECORDS", tmp_path / "records")
+    monkeypatch.setattr(sweep, "RUNS", tmp_path / "runs")
+    return tmp_path
+
+
+def test_grid_is_the_promised_one():
+    cells = sweep.grid()
+    unique = {cell.run_id: cell for cell in cells}
+
+    def count(group, **match):
+        return len([c for c in cells if c.group == group and all(getattr(c, k) == v for k, v in match.items())])
+
+    # six heads x two envs, two heads x two scripts, three variants x two tau settings, three Humanoid heads
+    assert count("ppo-heads") == 6 * 2 * 3 and count("ppo-heads", total_timesteps=300_000) == 36
+    assert count("trpo-acktr") == 2 * 2 * 3 and count("trpo-acktr", env_id="Hopper-v4") == 12
+    assert count("unimodal-variants") == 3 * 2 * 3 and count("unimodal-variants", learn_tau=True) == 9
+    assert count("ppo-humanoid", total_timesteps=1_000_000, env_id="Humanoid-v4") == 9
+    assert {cell.seed for cell in cells} == set(sweep.SEEDS) == {1, 2, 3}
+    # the fixed-tau poisson run is in two groups and runs once
+    assert len(unique) == len(cells) - 3
+
+
+def test_command_continues_from_a_checkpoint(sandbox):
+    cell = sweep.Cell("ppo-heads", "ppo", "Hopper-v4", "unimodal", 2, 300_000)
+    command = cell.command()
+    assert "--resume" not in command and "--save-model" in command
+    assert command[command.index("--num-bins") + 1] == "11" and "poisson" in command
+    checkpoint = sandbox / "runs" / cell.run_id / "checkpoint.pt"
+    checkpoint.parent.mkdir(parents=True)
+    checkpoint.write_bytes(b"")
+    assert cell.command()[-2:] == ["--resume", str(checkpoint)]
+
+
+def test_a_run_leaves_a_record_and_is_then_skipped(sandbox, monkeypatch):
+    cell = sweep.Cell("test", "ppo", "InvertedPendulum-v4", "unimodal", 1, 2048)
+    # two short iterations and a short final evaluation, through the command the sweep builds
+    command = sweep.Cell.command
+    monkeypatch.setattr(sweep.Cell, "command", lambda self: command(self) + ["--num-steps", "1024", "--final-eval-episodes", "2"])  # fmt: skip
+    message = sweep.run_cell(cell)
+    assert message.startswith("done"), message
+    record = json.loads(sweep.record_path(cell).read_text())
+    assert record["run_id"] == cell.run_id and record["cell"]["seed"] == 1
+    assert record["final_eval_mean"] > 0 and record["steps_per_second"] > 0
+    assert record["episodic_return"], "no learning curve in the record"
+    assert (sandbox / "runs" / cell.run_id / "checkpoint.pt").exists()
+    assert sweep.run_cell(cell).startswith("skip")
+
+
+def test_aggregate_writes_mean_and_std_over_seeds_and_the_reading(sandbox):
+    cells = [sweep.Cell("ppo-heads", "ppo", "Hopper-v4", "gaussian", seed, 300_000) for seed in sweep.SEEDS]
+    cells.append(replace(cells[0], policy="ordinal"))
+    (sandbox / "records").mkdir()
+    for cell, value in zip(cells[:2], (1000.0, 3000.0), strict=True):
+        record = {"run_id": cell.run_id, "final_eval_mean": value, "steps_per_second": 500.0, "machine": "m"}
+        record["episodic_return"] = [(0, 0.0), (300_000, value)]
+        (sandbox / "records" / f"{cell.run_id}.json").write_text(json.dumps(record))
+    (sandbox / "reading.md").write_text("## Reading\n\nhand-written\n")
+    sweep.aggregate(cells)
+    results = (sandbox / "RESULTS.md").read_text()
+    assert "| ppo | Hopper-v4 | gaussian | - | 300,000 | 2/3 | 2000 +- 1000 | 500 |" in results
+    assert "| ppo | Hopper-v4 | ordinal | 11 | 300,000 | 0/1 | - | - |" in results
+    assert results.rstrip().endswith("hand-written")
