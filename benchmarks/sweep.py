@@ -194,6 +194,8 @@ def aggregate(cells: list[Cell]) -> None:
     ]
     lines += [
         "Final return: deterministic evaluation (10 episodes) at the end of each run, mean +- std over seeds.",
+        "Training return: the stochastic policy's episodes in the last 1 % of each run's steps (the last",
+        "point of its learning curve), mean over seeds.",
         "Steps/s as measured inside the sweep, where --workers runs share the machine (benchmarks/speed.py",
         "measures speed alone).",
         "",
@@ -204,8 +206,8 @@ def aggregate(cells: list[Cell]) -> None:
             " ".join(group_cells[0].command()[1:]).replace(str(ROOT) + "/", "").replace(str(RUNS), "benchmarks/runs")
         )
         lines += [f"## {group}", "", f"Each run, e.g.: `python {example}` (seeds {', '.join(map(str, SEEDS))}).", ""]
-        lines += ["| script | env | head | K | steps | seeds done | final return | steps/s |"]
-        lines += ["|---|---|---|---|---|---|---|---|"]
+        lines += ["| script | env | head | K | steps | seeds done | final return | training return | steps/s |"]
+        lines += ["|---|---|---|---|---|---|---|---|---|"]
         rows = {}
         for cell in group_cells:
             rows.setdefault((cell.script, cell.env_id, cell.label, cell.num_bins, cell.total_timesteps), []).append(
@@ -219,9 +221,11 @@ def aggregate(cells: list[Cell]) -> None:
             if len(returns) == 1:
                 result = f"{returns[0]:.0f} (one seed)"
             rate = f"{np.mean(speed):.0f}" if speed else "-"
+            last = [record["episodic_return"][-1][1] for record in done if record["episodic_return"]]
+            training = f"{np.mean(last):.0f}" if last else "-"
             k = num_bins if label.split()[0] in ("gibbs", "ordinal", "unimodal") else "-"
             lines.append(
-                f"| {script} | {env_id} | {label} | {k} | {steps:,} | {len(done)}/{len(row_cells)} | {result} | {rate} |"
+                f"| {script} | {env_id} | {label} | {k} | {steps:,} | {len(done)}/{len(row_cells)} | {result} | {training} | {rate} |"
             )
         lines.append("")
     machines = sorted({record["machine"] for record in records.values()})

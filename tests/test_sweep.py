@@ -77,6 +77,6 @@ def test_aggregate_writes_mean_and_std_over_seeds_and_the_reading(sandbox):
     (sandbox / "reading.md").write_text("## Reading\n\nhand-written\n")
     sweep.aggregate(cells)
     results = (sandbox / "RESULTS.md").read_text()
-    assert "| ppo | Hopper-v4 | gaussian | - | 300,000 | 2/3 | 2000 +- 1000 | 500 |" in results
-    assert "| ppo | Hopper-v4 | ordinal | 11 | 300,000 | 0/1 | - | - |" in results
+    assert "| ppo | Hopper-v4 | gaussian | - | 300,000 | 2/3 | 2000 +- 1000 | 2000 | 500 |" in results
+    assert "| ppo | Hopper-v4 | ordinal | 11 | 300,000 | 0/1 | - | - | - |" in results
     assert results.rstrip().endswith("hand-written")
