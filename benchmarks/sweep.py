@@ -312,11 +312,12 @@ def main() -> None:
     if not args.aggregate_only:
         unique = {cell.run_id: cell for cell in cells}  # a run shared by two groups runs once
         # seed-major order: a sweep cut short has one seed of every cell before a second of any
-        todo = sorted((cell for cell in unique.values() if not record_path(cell).exists()), key=lambda cell: cell.seed)
-        todo = todo[: args.max_runs]
-        print(
-            f"{len(cells) - len(todo)} of {len(cells)} runs recorded; starting {len(todo)} with {args.workers} workers"
+        missing = sorted(
+            (cell for cell in unique.values() if not record_path(cell).exists()), key=lambda cell: cell.seed
         )
+        todo = missing[: args.max_runs]
+        recorded = len(unique) - len(missing)
+        print(f"{recorded} of {len(unique)} runs recorded; starting {len(todo)} with {args.workers} workers")
         pool = ThreadPoolExecutor(args.workers)
         futures = [pool.submit(run_cell, cell) for cell in todo]
         try:
