@@ -145,6 +145,17 @@ def learning_curve(run_dir: Path, tag: str, points: int = 100) -> list[tuple[int
     return curve
 
 
+def final_scalars(run_dir: Path, prefix: str = "head/") -> dict[str, float]:
+    """The last logged value of every TensorBoard scalar under `prefix` (the head diagnostics:
+    tau, Poisson rate, modal mass, end-bin mode share, gaussian std, ...)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    accumulator = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    accumulator.Reload()
+    tags = [tag for tag in accumulator.Tags()["scalars"] if tag.startswith(prefix)]
+    return {tag: float(accumulator.Scalars(tag)[-1].value) for tag in tags}
+
+
 def run_cell(cell: Cell) -> str:
     if record_path(cell).exists():
         return f"skip {cell.run_id} (recorded)"
@@ -170,6 +181,7 @@ def run_cell(cell: Cell) -> str:
         "finished": time.strftime("%Y-%m-%d %H:%M"),
         "episodic_return": learning_curve(run_dir, "charts/episodic_return"),
         "eval_return": learning_curve(run_dir, "eval/episodic_return"),
+        "final_head": final_scalars(run_dir),
     }
     RECORDS.mkdir(parents=True, exist_ok=True)
     temporary = record_path(cell).with_suffix(".tmp")

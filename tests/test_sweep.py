@@ -62,6 +62,7 @@ def test_a_run_leaves_a_record_and_is_then_skipped(sandbox, monkeypatch):
     assert record["run_id"] == cell.run_id and record["cell"]["seed"] == 1
     assert record["final_eval_mean"] > 0 and record["steps_per_second"] > 0
     assert record["episodic_return"], "no learning curve in the record"
+    assert 0 < record["final_head"]["head/modal_mass"] <= 1 and record["final_head"]["head/tau"] == 2.5
     assert (sandbox / "runs" / cell.run_id / "checkpoint.pt").exists()
     assert sweep.run_cell(cell).startswith("skip")
 
