@@ -124,16 +124,21 @@ def record_path(cell: Cell) -> Path:
     return RECORDS / f"{cell.run_id}.json"
 
 
-def learning_curve(run_dir: Path, tag: str, points: int = 100) -> list[tuple[int, float]]:
-    """The scalar `tag` from the run's TensorBoard files, averaged into at most `points` bins."""
+def read_scalars(run_dir: Path) -> dict[str, list]:
+    """Every TensorBoard scalar of a run folder, read once: tag -> its events (step, value)."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     accumulator = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
     accumulator.Reload()
-    if tag not in accumulator.Tags()["scalars"]:
+    return {tag: accumulator.Scalars(tag) for tag in accumulator.Tags()["scalars"]}
+
+
+def learning_curve(scalars: dict[str, list], tag: str, points: int = 100) -> list[tuple[int, float]]:
+    """The scalar `tag`, averaged into at most `points` bins."""
+    if tag not in scalars:
         return []
-    steps = np.array([event.step for event in accumulator.Scalars(tag)])
-    values = np.array([event.value for event in accumulator.Scalars(tag)])
+    steps = np.array([event.step for event in scalars[tag]])
+    values = np.array([event.value for event in scalars[tag]])
     if len(steps) <= points:
         return [(int(s), float(v)) for s, v in zip(steps, values, strict=True)]
     edges = np.linspace(steps.min(), steps.max() + 1, points + 1)
@@ -145,15 +150,10 @@ def learning_curve(run_dir: Path, tag: str, points: int = 100) -> list[tuple[int
     return curve
 
 
-def final_scalars(run_dir: Path, prefix: str = "head/") -> dict[str, float]:
-    """The last logged value of every TensorBoard scalar under `prefix` (the head diagnostics:
-    tau, Poisson rate, modal mass, end-bin mode share, gaussian std, ...)."""
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    accumulator = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
-    accumulator.Reload()
-    tags = [tag for tag in accumulator.Tags()["scalars"] if tag.startswith(prefix)]
-    return {tag: float(accumulator.Scalars(tag)[-1].value) for tag in tags}
+def final_scalars(scalars: dict[str, list], prefix: str = "head/") -> dict[str, float]:
+    """The last logged value of every scalar under `prefix` (the head diagnostics: tau, Poisson
+    rate, modal mass, end-bin mode share, gaussian std, ...)."""
+    return {tag: float(events[-1].value) for tag, events in scalars.items() if tag.startswith(prefix)}
 
 
 def run_cell(cell: Cell) -> str:
@@ -170,6 +170,7 @@ def run_cell(cell: Cell) -> str:
         return f"FAILED {cell.run_id} (exit {process.returncode}, see {log})"
     run_dir = RUNS / cell.run_id
     summary = json.loads((run_dir / "summary.json").read_text())
+    scalars = read_scalars(run_dir)
     record = {
         "cell": cell.__dict__,
         "run_id": cell.run_id,
@@ -179,9 +180,9 @@ def run_cell(cell: Cell) -> str:
         "wall_time_seconds": summary["wall_time_seconds"],
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}",
         "finished": time.strftime("%Y-%m-%d %H:%M"),
-        "episodic_return": learning_curve(run_dir, "charts/episodic_return"),
-        "eval_return": learning_curve(run_dir, "eval/episodic_return"),
-        "final_head": final_scalars(run_dir),
+        "episodic_return": learning_curve(scalars, "charts/episodic_return"),
+        "eval_return": learning_curve(scalars, "eval/episodic_return"),
+        "final_head": final_scalars(scalars),
     }
     RECORDS.mkdir(parents=True, exist_ok=True)
     temporary = record_path(cell).with_suffix(".tmp")
