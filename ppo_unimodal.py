@@ -1022,7 +1022,9 @@ def train(args: Args) -> dict:
     run = TrainingRun(args)
     agent, batch_size = run.agent, run.batch_size
     minibatch_size = batch_size // args.num_minibatches
-    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, foreach=True)
+    # fused: the whole Adam update in one kernel; on the CPU the foreach path still loops over
+    # the parameter tensors, about 0.3 ms of each Humanoid minibatch step (profile_step.py).
+    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
     run.checkpoint_with(save_state=optimizer.state_dict, load_state=optimizer.load_state_dict)
 
     for iteration in run.iterations():

@@ -1178,7 +1178,7 @@ def train(args: Args) -> dict:
     agent, batch_size = run.agent, run.batch_size
     actor_parameters = policy_parameters(agent)
     # Only the critic has an optimizer: the policy moves by the natural-gradient step alone.
-    critic_optimizer = torch.optim.Adam(agent.critic.parameters(), lr=args.critic_learning_rate, foreach=True)
+    critic_optimizer = torch.optim.Adam(agent.critic.parameters(), lr=args.critic_learning_rate, fused=True)
     counters = {"line_search_failures": 0}
 
     def save_state() -> dict:

@@ -54,7 +54,7 @@ def profile(policy: str, obs_dim: int, action_dim: int, repeats: int) -> None:
             "value": microseconds(lambda: agent.value(obs), repeats),
             "to_unit_action": microseconds(lambda: agent.to_unit_action(sample).numpy(), repeats),
         }
-    optimizer = torch.optim.Adam(agent.parameters(), lr=3e-4, eps=1e-5, foreach=True)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=3e-4, eps=1e-5, fused=True)
     batch_obs = torch.randn(64, obs_dim)
     with torch.no_grad():
         batch_samples = agent.distribution(batch_obs).sample()
