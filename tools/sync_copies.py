@@ -1,7 +1,7 @@
 """Copy the shared blocks of ppo_unimodal.py into the other scripts.
 
 Each script stands alone, so two blocks live in several files: the policy heads (with Agent)
-and the run bookkeeping (environments, normalization, evaluation, checkpoints, command line).
+and the run helpers (rollouts, environments, normalization, evaluation, checkpoints, command line).
 ppo_unimodal.py holds the reference copy: edit it there, then run this to update the others.
 tests/test_copies.py fails while any copy differs.
 
@@ -18,11 +18,11 @@ REFERENCE = "ppo_unimodal"
 # block name -> (first line of its banner text, text of its end line), and where it is copied
 BLOCKS = {
     "policy heads": ("# Policy heads. This block", "end of policy heads"),
-    "run bookkeeping": ("# Environments, normalization, evaluation, checkpoints.", "end of run bookkeeping"),
+    "run helpers": ("# Rollouts, environments, normalization, evaluation, checkpoints.", "end of run helpers"),
 }
 COPIES = {
     "policy heads": ["trpo_unimodal", "acktr_unimodal", "variance_bandit"],
-    "run bookkeeping": ["trpo_unimodal", "acktr_unimodal"],
+    "run helpers": ["trpo_unimodal", "acktr_unimodal"],
 }
 
 
