@@ -52,7 +52,7 @@ def profile(policy: str, obs_dim: int, action_dim: int, repeats: int) -> None:
             "sample": microseconds(lambda: dist.sample(), repeats),
             "log_prob": microseconds(lambda: dist.log_prob(sample), repeats),
             "value": microseconds(lambda: agent.value(obs), repeats),
-            "to_unit_action": microseconds(lambda: agent.to_unit_action(sample).numpy(), repeats),
+            "to_unit_action": microseconds(lambda: agent.head.to_unit_action(sample).numpy(), repeats),
         }
     optimizer = torch.optim.Adam(agent.parameters(), lr=3e-4, eps=1e-5, fused=True)
     batch_obs = torch.randn(64, obs_dim)

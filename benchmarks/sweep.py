@@ -76,7 +76,7 @@ class Cell:
         if self.learn_tau:
             command += ["--learn-tau"]
         # a checkpoint every 10 iterations: a sweep stopped with Ctrl-C (or killed) continues
-        # the run where it stopped rather than from step 0; the resumed run is bit-identical
+        # the run from its last checkpoint rather than from step 0 (with fresh episodes)
         command += ["--save-model", "--save-every", "10"]
         checkpoint = RUNS / self.run_id / "checkpoint.pt"
         if checkpoint.exists():
@@ -164,7 +164,7 @@ def run_cell(cell: Cell) -> str:
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "w") as output:
         process = subprocess.run(cell.command(), cwd=ROOT, stdout=output, stderr=subprocess.STDOUT)
-    if process.returncode == 130:
+    if process.returncode in (130, 143):  # Ctrl-C or SIGTERM: the run saved a checkpoint
         return f"stopped {cell.run_id} at its last checkpoint (the next sweep continues it)"
     if process.returncode != 0:
         return f"FAILED {cell.run_id} (exit {process.returncode}, see {log})"

@@ -1,6 +1,6 @@
 """The copied blocks are identical in every script, as text and in behaviour.
 
-Each script stands alone, so the policy heads (with Agent) and the run bookkeeping block are
+Each script stands alone, so the policy heads (with Agent) and the run helpers block are
 copied into each one; ppo_unimodal.py holds the reference copy, and
 `python tools/sync_copies.py` updates the others after an edit there.
 """
@@ -14,7 +14,7 @@ import torch
 from tools.sync_copies import COPIES, REFERENCE, block
 
 HEAD_SCRIPTS = COPIES["policy heads"]
-TRAINING_SCRIPTS = COPIES["run bookkeeping"]
+TRAINING_SCRIPTS = COPIES["run helpers"]
 
 
 @pytest.mark.parametrize("module", HEAD_SCRIPTS)
@@ -23,8 +23,8 @@ def test_policy_heads_are_identical_text(module):
 
 
 @pytest.mark.parametrize("module", TRAINING_SCRIPTS)
-def test_run_bookkeeping_is_identical_text(module):
-    assert block(module, "run bookkeeping") == block(REFERENCE, "run bookkeeping")
+def test_run_helpers_are_identical_text(module):
+    assert block(module, "run helpers") == block(REFERENCE, "run helpers")
 
 
 CONFIGS = [(policy, "poisson", False) for policy in ("gaussian", "gaussian-tanh", "beta", "gibbs", "ordinal")]

@@ -16,7 +16,8 @@ import ppo_unimodal as ppo
 OBS_DIM, ACTION_DIM, BATCH = 7, 3, 16
 
 # (policy, unimodal variant, learn tau): every head and every unimodal variant
-CONFIGS = [(policy, "poisson", False) for policy in ppo.HEADS]
+HEADS = ("gaussian", "gaussian-tanh", "beta", "gibbs", "ordinal", "unimodal")
+CONFIGS = [(policy, "poisson", False) for policy in HEADS]
 CONFIGS += [("unimodal", "paper", False), ("unimodal", "released", False)]
 CONFIGS += [("unimodal", "poisson", True), ("gibbs", "poisson", True)]
 IDS = [f"{policy}-{variant}{'-learn-tau' if learn else ''}" for policy, variant, learn in CONFIGS]
@@ -119,7 +120,7 @@ def test_actions_inside_bounds(policy, variant, learn_tau):
     obs = 10 * observations()
     with torch.no_grad():
         samples = agent.distribution(obs).sample((50,))
-        actions = agent.to_unit_action(samples)
+        actions = agent.head.to_unit_action(samples)
         deterministic = agent.deterministic_action(obs)
     assert actions.shape == (50, BATCH, ACTION_DIM) and deterministic.shape == (BATCH, ACTION_DIM)
     assert actions.abs().max() <= 1 and deterministic.abs().max() <= 1
@@ -279,7 +280,7 @@ def test_bad_head_settings_are_rejected(overrides, message):
     for key, value in overrides.items():
         setattr(args, key, value)
     with pytest.raises(ppo.UsageError, match=message):
-        ppo.Agent(OBS_DIM, ACTION_DIM, args)
+        ppo.check_policy_args(args)
 
 
 def test_learned_gibbs_tau_starts_midway_when_its_default_is_on_the_bound():

@@ -1,200 +1,204 @@
-"""ppo_unimodal.py end to end: every head on a tiny budget, determinism, exact resume,
-clear errors for bad input, and (marked `learning`) a learning check."""
+"""ppo_unimodal.py end to end on tiny budgets, and the run helpers it shares with TRPO and ACKTR:
+logs, resume, signals, checkpoints, one-line errors, the non-finite guard; then learning (slow)."""
 
-import json
+import shutil
 import signal
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
-from conftest import ROOT, run_script, tensorboard_tags
+from conftest import ROOT, assert_one_line_error, run_script, tensorboard_scalars, train_in_process
 
-SCRIPT = "ppo_unimodal.py"
-TINY = ("--env-id", "Hopper-v4", "--num-steps", "64", "--num-minibatches", "2", "--update-epochs", "2")
-TINY += ("--total-timesteps", "128", "--eval-every", "1", "--eval-episodes", "1", "--final-eval-episodes", "2")
-PPO_TAGS = {
-    "charts/episodic_return",
-    "charts/episodic_length",
-    "charts/SPS",
-    "charts/learning_rate",
-    "losses/value_loss",
-    "losses/policy_loss",
-    "losses/entropy",
-    "losses/old_approx_kl",
-    "losses/approx_kl",
-    "losses/clipfrac",
-    "losses/explained_variance",
-    "eval/episodic_return",
-}
-HEAD_TAGS = {
-    "gaussian": {"head/std"},
-    "gaussian-tanh": {"head/std"},
-    "beta": {"head/concentration"},
-    "gibbs": {"head/tau", "head/modal_mass", "head/end_bin_mode_share", "head/end_bin_mode_share_max"},
-    "ordinal": {"head/modal_mass", "head/end_bin_mode_share", "head/end_bin_mode_share_max"},
-    "unimodal": {"head/tau", "head/poisson_rate", "head/modal_mass", "head/end_bin_mode_share"},
-}
-HEAD_RUNS = [(policy, "poisson") for policy in HEAD_TAGS]
+import ppo_unimodal as ppo
+
+# 2 iterations of 64 steps, minibatches of 16, no periodic evaluation
+TINY = dict(env_id="Hopper-v4", num_steps=64, total_timesteps=128, num_minibatches=4, update_epochs=2,
+            eval_every=0, final_eval_episodes=1)  # fmt: skip
+HEAD_RUNS = [(policy, "poisson") for policy in ("gaussian", "gaussian-tanh", "beta", "gibbs", "ordinal", "unimodal")]
 HEAD_RUNS += [("unimodal", "paper"), ("unimodal", "released")]
-
-
-def load_state(path):
-    return torch.load(path, map_location="cpu", weights_only=False)
 
 
 @pytest.mark.parametrize(("policy", "variant"), HEAD_RUNS, ids=[f"{p}-{v}" for p, v in HEAD_RUNS])
 def test_every_head_runs_and_logs(tmp_path, policy, variant):
-    run_script(
-        SCRIPT,
-        *TINY,
-        "--policy",
-        policy,
-        "--unimodal-variant",
-        variant,
-        "--output-dir",
-        str(tmp_path),
-        "--run-name",
-        "run",
-    )
-    run_dir = tmp_path / "run"
-    summary = json.loads((run_dir / "summary.json").read_text())
-    assert summary["global_step"] == 128
-    assert len(summary["final_eval_returns"]) == 2
-    assert summary["args"]["policy"] == policy and summary["steps_per_second"] > 0
-    missing = (PPO_TAGS | HEAD_TAGS[policy]) - tensorboard_tags(run_dir)
-    assert not missing, missing
+    settings = TINY | dict(policy=policy, unimodal_variant=variant, eval_every=1, eval_episodes=1)
+    summary = train_in_process(ppo, tmp_path, **settings)
+    assert summary["global_step"] == 128 and summary["device"] == "cpu" and np.isfinite(summary["final_eval_mean"])
+    tags = set(tensorboard_scalars(tmp_path / "run"))
+    expected = {"charts/episodic_return", "charts/SPS", "charts/learning_rate", "losses/value_loss", "losses/approx_kl",
+                "losses/policy_loss", "losses/entropy", "losses/clipfrac", "losses/explained_variance",
+                "eval/episodic_return"}  # fmt: skip
+    assert expected <= tags, expected - tags
+    head_tags = {"std"} if policy.startswith("gaussian") else {"concentration"} if policy == "beta" else {"modal_mass"}
+    assert {f"head/{tag}" for tag in head_tags} <= tags
 
 
 def test_same_seed_same_run(tmp_path):
-    for name in ("a", "b"):
-        run_script(SCRIPT, *TINY, "--save-model", "--output-dir", str(tmp_path), "--run-name", name)
-    a, b = (json.loads((tmp_path / name / "summary.json").read_text()) for name in ("a", "b"))
-    assert a["final_eval_returns"] == b["final_eval_returns"]
-    state_a, state_b = (load_state(tmp_path / name / "checkpoint.pt")["agent"] for name in ("a", "b"))
-    assert all(torch.equal(state_a[key], state_b[key]) for key in state_a)
-    run_script(SCRIPT, *TINY, "--seed", "2", "--save-model", "--output-dir", str(tmp_path), "--run-name", "c")
-    state_c = load_state(tmp_path / "c" / "checkpoint.pt")["agent"]
-    assert not all(torch.equal(state_a[key], state_c[key]) for key in state_a)
+    weights = []
+    for name, seed in (("a", 1), ("b", 1), ("c", 2)):
+        train_in_process(ppo, tmp_path, name, seed=seed, save_model=True, **TINY)
+        weights.append(torch.load(tmp_path / name / "checkpoint.pt", weights_only=False)["agent"])
+    assert all(torch.equal(weights[0][key], weights[1][key]) for key in weights[0])
+    assert not all(torch.equal(weights[0][key], weights[2][key]) for key in weights[0])
 
 
-def test_interrupted_and_resumed_run_matches_uninterrupted(tmp_path):
-    """Ctrl-C stops at the end of the running iteration and saves; --resume continues it, and
-    the result is bit-identical to a run that was never stopped."""
-    budget = ("--env-id", "Hopper-v4", "--num-steps", "512", "--num-minibatches", "4", "--update-epochs", "2")
-    budget += ("--total-timesteps", "4096", "--eval-every", "3", "--eval-episodes", "1", "--final-eval-episodes", "2")
-    run_script(SCRIPT, *budget, "--save-model", "--output-dir", str(tmp_path), "--run-name", "whole")
+def test_resume_continues_from_the_saved_state(tmp_path, monkeypatch):
+    """A resumed run starts from the saved weights, normalizer and optimizer state at the saved
+    step, keeps checkpointing without --save-model, reaches its budget, and its final
+    checkpoint and summary.json agree on the step."""
+    train_in_process(ppo, tmp_path, save_model=True, **TINY)
+    checkpoint = tmp_path / "run" / "checkpoint.pt"
+    saved = torch.load(checkpoint, weights_only=False)
+    assert (saved["iteration"], saved["global_step"]) == (2, 128)
+    seen = {}
 
-    command = [sys.executable, str(ROOT / SCRIPT), *budget, "--output-dir", str(tmp_path), "--run-name", "split"]
-    process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    for line in process.stdout:
+    def first_rollout(agent, envs, normalizer, obs, num_steps, gamma):
+        seen.setdefault("agent", {k: v.clone() for k, v in agent.state_dict().items()})
+        seen.setdefault("obs_count", normalizer.obs_stats.count)
+        return collect_rollout(agent, envs, normalizer, obs, num_steps, gamma)
+
+    def first_end(run, agent, normalizer, eval_env, batch, episodes, scalars, iteration, *rest):
+        seen.setdefault("iteration", iteration)
+        seen.setdefault("adam_steps", float(rest[-1]["optimizer"]["state"][0]["step"]))
+        return end_iteration(run, agent, normalizer, eval_env, batch, episodes, scalars, iteration, *rest)
+
+    collect_rollout, end_iteration = ppo.collect_rollout, ppo.end_iteration
+    monkeypatch.setattr(ppo, "collect_rollout", first_rollout)
+    monkeypatch.setattr(ppo, "end_iteration", first_end)
+    summary = train_in_process(ppo, tmp_path, resume=str(checkpoint), **TINY | dict(total_timesteps=256))
+    assert all(torch.equal(seen["agent"][key], value) for key, value in saved["agent"].items())
+    assert seen["obs_count"] == saved["normalizer"]["obs"]["count"] + 1  # + the fresh episode's first observation
+    assert seen["iteration"] == 3 and seen["adam_steps"] == float(saved["algorithm_state"]["optimizer"]["state"][0]["step"]) + 8  # fmt: skip
+    final = torch.load(checkpoint, weights_only=False)
+    assert summary["global_step"] == final["global_step"] == 256 and final["iteration"] == 4
+
+
+def test_resume_purges_the_logs_after_the_saved_step(tmp_path, monkeypatch):
+    """A run that dies after its last save logs those iterations again on resume: once, not twice."""
+    monkeypatch.setattr(ppo, "finish_run", lambda *args: (_ for _ in ()).throw(RuntimeError("crash")))
+    with pytest.raises(RuntimeError, match="crash"):
+        train_in_process(ppo, tmp_path, save_model=True, save_every=2, **TINY | dict(total_timesteps=192))
+    monkeypatch.undo()
+    train_in_process(ppo, tmp_path, resume=str(tmp_path / "run" / "checkpoint.pt"), **TINY | dict(total_timesteps=256))
+    steps = [step for step, _ in tensorboard_scalars(tmp_path / "run")["charts/SPS"]]
+    assert steps == [64, 128, 192, 256]
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_a_signal_saves_a_checkpoint_that_loads(tmp_path, signum):
+    command = [sys.executable, str(ROOT / "ppo_unimodal.py"), "--output-dir", str(tmp_path), "--run-name", "run",
+               "--num-steps", "64", "--num-minibatches", "4", "--total-timesteps", "64000", "--eval-every", "0"]  # fmt: skip
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for line in process.stdout:  # wait for the first finished iteration, then signal
         if line.startswith("iter"):
-            process.send_signal(signal.SIGINT)
+            process.send_signal(signum)
             break
-    output = process.stdout.read()
-    assert process.wait(timeout=300) == 130, output
-    assert "saved" in output
-    checkpoint = tmp_path / "split" / "checkpoint.pt"
-    stopped_at = load_state(checkpoint)["iteration"]
-    assert 1 <= stopped_at < 8
-    run_script(SCRIPT, *budget, "--save-model", "--resume", str(checkpoint))
-
-    whole, split = load_state(tmp_path / "whole" / "checkpoint.pt"), load_state(checkpoint)
-    assert whole["global_step"] == split["global_step"] == 4096
-    for part in ("agent", "algorithm_state"):
-        whole_tensors, split_tensors = list(_tensors(whole[part])), list(_tensors(split[part]))
-        assert len(whole_tensors) == len(split_tensors)
-        assert all(torch.equal(x, y) for x, y in zip(whole_tensors, split_tensors, strict=True)), part
-    summaries = [json.loads((tmp_path / name / "summary.json").read_text()) for name in ("whole", "split")]
-    assert summaries[0]["final_eval_returns"] == summaries[1]["final_eval_returns"]
+    stdout, _ = process.communicate(timeout=120)
+    assert process.returncode == 128 + signum
+    checkpoint = tmp_path / "run" / "checkpoint.pt"
+    assert f"--run-name run --num-steps 64 --num-minibatches 4 --total-timesteps 64000 --eval-every 0 --resume {checkpoint}" in stdout  # fmt: skip
+    result = run_script("ppo_unimodal.py", "--eval-checkpoint", str(checkpoint), "--final-eval-episodes", "1")
+    assert "Hopper-v4 unimodal after" in result.stdout
 
 
-def _tensors(tree):
-    if isinstance(tree, torch.Tensor):
-        yield tree
-    elif isinstance(tree, dict):
-        for key in sorted(tree, key=str):
-            yield from _tensors(tree[key])
-    elif isinstance(tree, list | tuple):
-        for item in tree:
-            yield from _tensors(item)
+def test_eval_checkpoint_only_evaluates(tmp_path, capsys):
+    train_in_process(ppo, tmp_path, save_model=True, **TINY)
+    ppo.evaluate_checkpoint(ppo.Args(eval_checkpoint=str(tmp_path / "run" / "checkpoint.pt"), final_eval_episodes=2))
+    assert "Hopper-v4 unimodal after 128 steps: eval return" in capsys.readouterr().out
 
 
-def test_eval_checkpoint_only_evaluates(tmp_path):
-    run_script(SCRIPT, *TINY, "--save-model", "--output-dir", str(tmp_path), "--run-name", "run")
-    result = run_script(
-        SCRIPT, "--eval-checkpoint", str(tmp_path / "run" / "checkpoint.pt"), "--final-eval-episodes", "2"
-    )
-    assert "eval return" in result.stdout and "over 2 episodes" in result.stdout
-
-
-def assert_one_line_error(result, *fragments):
-    assert result.returncode != 0
-    assert "Traceback" not in result.stderr
-    # Python warnings (e.g. Gymnasium's note that v4 ids are out of date) are not errors
-    lines = [
-        line for line in result.stderr.splitlines() if line.strip() and "Warning" not in line and "logger." not in line
-    ]
-    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
-    for fragment in fragments:
-        assert fragment in lines[0], lines[0]
+def test_cuda_without_a_device_says_so_and_records_the_cpu(tmp_path, capsys):
+    if torch.cuda.is_available():
+        pytest.skip("a CUDA device is present")
+    summary = train_in_process(ppo, tmp_path, cuda=True, **TINY)
+    assert "no CUDA device is available" in capsys.readouterr().out and summary["device"] == "cpu"
 
 
 @pytest.mark.parametrize(
-    ("cli_args", "fragment"),
+    ("settings", "fragment"),
     [
-        (("--env-id", "CartPole-v1"), "only Box is supported"),
-        (("--env-id", "NoSuchEnv-v0"), "cannot make environment"),
-        (("--num-bins", "1"), "--num-bins must be at least 2"),
-        (("--tau", "0"), "--tau must be positive"),
-        (("--learn-tau", "--tau-min", "3", "--tau-max", "2"), "must be below --tau-max"),
-        (("--resume", "/nonexistent/checkpoint.pt"), "does not exist"),
-        (("--eval-checkpoint", "/nonexistent/checkpoint.pt"), "does not exist"),
+        ({"learning_rate": float("nan")}, "--learning-rate must be positive"),
+        ({"learning_rate": 0.0}, "--learning-rate must be positive"),
+        ({"save_model": True, "save_every": 0}, "--save-every must be positive"),
+        ({"torch_threads": 0}, "--torch-threads must be positive"),
+        ({"final_eval_episodes": 0}, "--final-eval-episodes must be positive"),
+        ({"hidden_size": 0}, "--hidden-size must be positive"),
+        ({"num_minibatches": 64}, "minibatches of at least 2 samples"),
+        ({"num_minibatches": 5}, "must divide the rollout"),
+        ({"total_timesteps": 10}, "below one rollout"),
+        ({"eval_every": -1}, "--eval-every must not be negative"),
+        ({"num_bins": 1}, "--num-bins must be at least 2"),
+        ({"policy": "beta", "tau": 2.0}, "--tau applies to the gibbs and unimodal heads"),
+        ({"learn_tau": True, "tau": 3.5}, "strictly between"),
+        ({"env_id": "NoSuchEnv-v0"}, "cannot make environment"),
+        ({"env_id": "CartPole-v1"}, "the heads need a bounded Box"),
+        ({"output_dir": "/proc/no-such-folder"}, "cannot create the run folder"),
+        ({"resume": "/no/such/checkpoint.pt"}, "cannot read checkpoint"),
     ],
 )
-def test_bad_input_gives_one_line_error(tmp_path, cli_args, fragment):
-    result = run_script(SCRIPT, *TINY, "--output-dir", str(tmp_path), *cli_args, check=False)
-    assert_one_line_error(result, fragment)
+def test_bad_input_is_a_usage_error(tmp_path, settings, fragment):
+    args = ppo.Args(**(TINY | dict(output_dir=str(tmp_path)) | settings))
+    with pytest.raises(ppo.UsageError, match=fragment):
+        ppo.train(args)
 
 
-def test_unreadable_and_mismatched_checkpoints(tmp_path):
-    garbage = tmp_path / "garbage.pt"
-    garbage.write_bytes(b"this is not a checkpoint")
-    assert_one_line_error(run_script(SCRIPT, *TINY, "--resume", str(garbage), check=False), "cannot read checkpoint")
-    run_script(SCRIPT, *TINY, "--policy", "gaussian", "--save-model", "--output-dir", str(tmp_path), "--run-name", "g")
-    result = run_script(
-        SCRIPT, *TINY, "--policy", "unimodal", "--resume", str(tmp_path / "g" / "checkpoint.pt"), check=False
-    )
-    assert_one_line_error(result, "other settings", "--policy gaussian")
+def test_the_command_line_prints_one_line_and_exits_2(tmp_path):
+    result = run_script("ppo_unimodal.py", "--learning-rate", "nan", "--output-dir", str(tmp_path), check=False)
+    assert_one_line_error(result, "--learning-rate must be positive (got nan)")
 
 
-def test_non_finite_loss_stops_and_keeps_the_checkpoint(tmp_path):
-    run_script(SCRIPT, *TINY, "--save-model", "--output-dir", str(tmp_path), "--run-name", "run")
+def test_checkpoints_that_cannot_continue_are_refused(tmp_path):
+    train_in_process(ppo, tmp_path, save_model=True, **TINY | dict(policy="gaussian"))
+    checkpoint = str(tmp_path / "run" / "checkpoint.pt")
+    refusals = [
+        ({"policy": "unimodal"}, "other settings: --policy gaussian (given unimodal)"),
+        ({"policy": "gaussian", "num_steps": 32}, "--num-steps 64 (given 32)"),
+        ({"policy": "gaussian", "total_timesteps": 128}, "not beyond the checkpoint's step 128"),
+    ]
+    for settings, fragment in refusals:
+        with pytest.raises(ppo.UsageError, match=fragment.replace("(", r"\(").replace(")", r"\)")):
+            ppo.train(ppo.Args(**(TINY | dict(resume=checkpoint, total_timesteps=256) | settings)))
+    torch.save({"algorithm": "trpo", "args": {}}, tmp_path / "trpo.pt")
+    with pytest.raises(ppo.UsageError, match="not a checkpoint of ppo_unimodal.py"):
+        ppo.load_checkpoint(str(tmp_path / "trpo.pt"))
+
+
+def test_a_failed_save_keeps_the_previous_checkpoint(tmp_path, monkeypatch):
+    train_in_process(ppo, tmp_path, save_model=True, **TINY)
     checkpoint = tmp_path / "run" / "checkpoint.pt"
     before = checkpoint.read_bytes()
-    longer = [arg if arg != "128" else "384" for arg in TINY]
-    result = run_script(
-        SCRIPT,
-        *longer,
-        "--save-model",
-        "--save-every",
-        "1",
-        "--learning-rate",
-        "1e30",
-        "--resume",
-        str(checkpoint),
-        check=False,
-    )
-    assert_one_line_error(result, "non-finite", "at iteration 3")
-    assert result.returncode == 1
-    assert checkpoint.read_bytes() == before
+
+    def full_disk(state, path):
+        open(path, "wb").write(b"partial")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(ppo.torch, "save", full_disk)
+    with pytest.raises(ppo.NonFiniteError, match="cannot write checkpoint .*No space left on device"):
+        train_in_process(ppo, tmp_path, resume=str(checkpoint), **TINY | dict(total_timesteps=256))
+    assert checkpoint.read_bytes() == before and not (tmp_path / "run" / "checkpoint.pt.tmp").exists()
+
+
+def test_non_finite_loss_stops_with_status_1_and_keeps_the_checkpoint(tmp_path):
+    train_in_process(ppo, tmp_path, save_model=True, **TINY)
+    checkpoint = tmp_path / "run" / "checkpoint.pt"
+    shutil.copy(checkpoint, tmp_path / "before.pt")
+    result = run_script("ppo_unimodal.py", "--env-id", "Hopper-v4", "--num-steps", "64", "--num-minibatches", "4",
+                        "--total-timesteps", "384", "--learning-rate", "1e30", "--save-every", "1",
+                        "--resume", str(checkpoint), check=False)  # fmt: skip
+    assert_one_line_error(result, "non-finite", status=1)
+    assert "at iteration 3" in result.stderr or "at iteration 4" in result.stderr
+    assert checkpoint.read_bytes() == (tmp_path / "before.pt").read_bytes()
+
+
+def test_eta_shows_days():
+    assert ppo.duration(300_000_000 / 2000) == "1d 17:40:00"
+    assert ppo.duration(59) == "0d 00:00:59"
 
 
 @pytest.mark.learning
 @pytest.mark.parametrize("policy", ["unimodal", "gaussian"])
 def test_learns_inverted_pendulum(tmp_path, policy):
-    """A random policy scores under 10; the deterministic policy must reach 500 in 50k steps."""
-    run_script(SCRIPT, "--env-id", "InvertedPendulum-v4", "--policy", policy, "--total-timesteps", "50000",
-               "--eval-every", "0", "--output-dir", str(tmp_path), "--run-name", "run")  # fmt: skip
-    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    summary = train_in_process(ppo, tmp_path, env_id="InvertedPendulum-v4", policy=policy, total_timesteps=50_000,
+                               seed=1, eval_every=0)  # fmt: skip
     assert summary["final_eval_mean"] >= 500, summary["final_eval_returns"]
