@@ -1,28 +1,34 @@
 """ACKTR with a unimodal (Poisson) policy over discretized continuous actions.
 
-The ACKTR member of the single-file reference for "Discretizing Continuous Action Space
-with Unimodal Probability Distributions for On-Policy Reinforcement Learning" (the paper
-applies the unimodal head to PPO, TRPO and ACKTR; its ACKTR runs use K in {9, 11, 15}).
-The heads, environments, normalization, evaluation and checkpoints are the same code as
-in ppo_unimodal.py, copied verbatim; only the update differs.
+The ACKTR member of the single-file reference for "Discretizing Continuous Action Space with
+Unimodal Probability Distributions for On-Policy Reinforcement Learning" (the paper applies the
+unimodal head to PPO, TRPO and ACKTR; its ACKTR runs use K in {9, 11, 15}). The policy heads
+and the run helpers are the same code as in ppo_unimodal.py, copied verbatim; only the update
+differs.
 
-ACKTR (Wu et al. 2017, "Scalable trust-region method for deep reinforcement learning
-using Kronecker-factored approximation") is an actor-critic whose steps are natural
-gradient steps inside a KL trust region, with the Fisher matrix approximated by K-FAC
-(Martens & Grosse 2015). Each update of this script:
-  1. collects --num-steps steps per environment and computes GAE advantages (lambda 0.97,
-     as continuous-control ACKTR does; the A2C-style n-step returns of the Atari version
-     are GAE with lambda = 1 and are available as --gae-lambda 1);
-  2. Fisher pass: for every Linear layer of actor and critic, hooks record the layer input
-     a (with a ones column for the bias) and the gradient g of a sampled Fisher loss with
-     respect to the pre-activation; A = E[a a^T] and G = E[g g^T] are running averages
-     (decay --stat-decay) and are eigendecomposed every --eigen-every Fisher passes;
-  3. the policy-gradient step: V = Q_G [(Q_G^T dW Q_A) / (d_G d_A^T + damping)] Q_A^T per
-     layer, i.e. (A kron G + damping I)^-1 vec(dW), scaled by the trust region
-     nu = min(1, sqrt(kl_clip / (lr^2 sum <V, dW>))), then SGD with momentum; the step size
-     lr adapts to the KL measured after the step;
-  4. --value-iterations K-FAC (Gauss-Newton) steps of the critic on the squared error,
-     each inside its own trust region on the value change.
+ACKTR (Wu et al. 2017) is an actor-critic whose steps are natural-gradient steps inside a KL
+trust region, with the Fisher matrix approximated by K-FAC (Martens & Grosse 2015). For a
+Linear layer s = W a, where a carries an extra ones column so that the bias is the last column
+of W, the Fisher block of vec(W) is approximated by a Kronecker product of two small factors,
+
+    F ~ A kron G,    A = E[a a^T],    G = E[g g^T],    g = d log pi(a~ | s) / d s,  a~ ~ pi,
+
+kept as running averages (decay --stat-decay). With A = Q_A diag(d_A) Q_A^T and
+G = Q_G diag(d_G) Q_G^T (eigendecomposed every --eigen-every updates), the damped natural
+gradient (A kron G + damping I)^-1 vec(dW) of the layer's gradient dW is exactly
+
+    V = Q_G [(Q_G^T dW Q_A) / (d_G d_A^T + damping)] Q_A^T          (division elementwise)
+
+One factor nu for all layers keeps the step lr nu V inside the trust region, i.e. its
+quadratic KL estimate 0.5 lr^2 nu^2 sum <V, dW> at most kl_clip / 2:
+
+    nu = min(1, sqrt(kl_clip / (lr^2 sum_layers <V, dW>)))
+
+and SGD with momentum m takes it: buffer = m buffer + nu V, W -= lr (1 - m) buffer. After
+each policy step the step size adapts to the KL measured between the old and new policy on
+the rollout: lr / 1.5 when it exceeds 2 kl_clip, lr * 1.5 when it is below kl_clip / 2. The
+critic takes --value-iterations steps of the same kind on the squared error (its Fisher is
+the Gauss-Newton matrix), each inside its own trust region --value-kl-clip.
 
 Usage:
     python acktr_unimodal.py --env-id Hopper-v4 --num-bins 11
@@ -36,13 +42,12 @@ import contextlib
 import json
 import math
 import os
-import random
+import shlex
 import signal
 import sys
 import time
-import warnings
 from collections import deque
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from functools import partial
 from typing import Literal
 
@@ -69,7 +74,7 @@ class Args:
     torch_threads: int = 1
     """torch CPU threads; one is fastest for these small networks"""
     cuda: bool = False
-    """run the networks on a CUDA device when one is available"""
+    """run the networks on a CUDA device when one is available (the run prints and records its device)"""
     output_dir: str = "runs"
     """folder that holds one sub-folder per run (TensorBoard logs, checkpoint, summary.json)"""
     run_name: str | None = None
@@ -140,11 +145,11 @@ class Args:
     capture_video: bool = False
     """record one final evaluation episode to <run>/videos (needs moviepy and an OpenGL backend)"""
     save_model: bool = False
-    """write <run>/checkpoint.pt every --save-every iterations and at the end (Ctrl-C always saves)"""
+    """write <run>/checkpoint.pt every --save-every iterations and at the end (Ctrl-C and SIGTERM always save)"""
     save_every: int = 10
-    """iterations between checkpoints when --save-model is set"""
+    """iterations between checkpoints of a run that saves"""
     resume: str | None = None
-    """continue the run saved in this checkpoint"""
+    """continue the run saved in this checkpoint (it keeps checkpointing)"""
     eval_checkpoint: str | None = None
     """only evaluate this checkpoint (its own settings) for --final-eval-episodes episodes"""
 
@@ -159,13 +164,17 @@ ALGORITHM = "acktr"
 # (Gaussian/Beta variates or bin indices) and maps samples to actions in [-1, 1]^D.
 # ======================================================================================
 
-HEADS = ("gaussian", "gaussian-tanh", "beta", "gibbs", "ordinal", "unimodal")
-UNIMODAL_VARIANTS = ("poisson", "paper", "released")
 DEFAULT_TAU = {"unimodal": 2.5, "gibbs": 1.5}  # the paper's settings
 
 
 class UsageError(Exception):
     """Bad input from the user: printed as one line, the script exits with status 2."""
+
+
+def check_positive(args, *names: str) -> None:
+    for name in names:
+        if not getattr(args, name) > 0:  # "not > 0" also rejects NaN
+            raise UsageError(f"--{name.replace('_', '-')} must be positive (got {getattr(args, name)})")
 
 
 def resolved_tau(args) -> float | None:
@@ -183,27 +192,23 @@ def resolved_tau(args) -> float | None:
 
 def check_policy_args(args) -> None:
     """Reject head settings that have no meaning, with a message that says why."""
-    if args.policy not in HEADS:
-        raise UsageError(f"unknown --policy {args.policy!r}; choose one of {', '.join(HEADS)}")
     if args.policy in ("gibbs", "ordinal", "unimodal") and args.num_bins < 2:
         raise UsageError(f"--num-bins must be at least 2 (got {args.num_bins})")
-    if args.tau is not None and args.policy not in DEFAULT_TAU:
-        raise UsageError(f"--tau applies to the gibbs and unimodal heads, not to {args.policy}")
-    if args.learn_tau and args.policy not in DEFAULT_TAU:
-        raise UsageError(f"--learn-tau applies to the gibbs and unimodal heads, not to {args.policy}")
+    for name in ("tau", "learn_tau"):
+        if getattr(args, name) not in (None, False) and args.policy not in DEFAULT_TAU:
+            raise UsageError(
+                f"--{name.replace('_', '-')} applies to the gibbs and unimodal heads, not to {args.policy}"
+            )
     tau = resolved_tau(args)
     if tau is not None and not tau > 0:
         raise UsageError(f"--tau must be positive (got {tau})")
     if args.learn_tau:
-        if not args.tau_min > 0:
-            raise UsageError(f"--tau-min must be positive (got {args.tau_min})")
-        if args.tau_min >= args.tau_max:
+        check_positive(args, "tau_min")
+        if not args.tau_min < args.tau_max:
             raise UsageError(f"--tau-min ({args.tau_min}) must be below --tau-max ({args.tau_max})")
         if not args.tau_min < tau < args.tau_max:
-            raise UsageError(
-                f"a learned temperature starts at --tau = {tau}, which must lie strictly between "
-                f"--tau-min {args.tau_min} and --tau-max {args.tau_max}"
-            )
+            raise UsageError(f"a learned temperature starts at --tau = {tau}, which must lie strictly between "
+                             f"--tau-min {args.tau_min} and --tau-max {args.tau_max}")  # fmt: skip
 
 
 def layer_init(layer: nn.Linear, std: float = math.sqrt(2), bias: float = 0.0) -> nn.Linear:
@@ -318,9 +323,6 @@ class DiscreteHead(nn.Module):
         self.action_dim, self.num_bins = action_dim, num_bins
         self.register_buffer("bin_values", torch.linspace(-1.0, 1.0, num_bins))
 
-    def logits(self, features: torch.Tensor) -> torch.Tensor:
-        raise NotImplementedError
-
     def forward(self, features: torch.Tensor) -> Distribution:
         bins = Categorical(logits=self.logits(features), validate_args=False)
         return Independent(bins, 1, validate_args=False)
@@ -386,8 +388,6 @@ class UnimodalHead(DiscreteHead):
 
     def __init__(self, hidden: int, action_dim: int, num_bins: int, temperature: Temperature, variant: str):
         super().__init__(action_dim, num_bins)
-        if variant not in UNIMODAL_VARIANTS:
-            raise UsageError(f"unknown --unimodal-variant {variant!r}; choose one of {', '.join(UNIMODAL_VARIANTS)}")
         self.variant, self.temperature = variant, temperature
         first_count = 1 if variant == "released" else 0
         counts = torch.arange(first_count, first_count + num_bins, dtype=torch.float32)
@@ -437,26 +437,18 @@ class Agent(nn.Module):
 
     def __init__(self, obs_dim: int, action_dim: int, args):
         super().__init__()
-        check_policy_args(args)
         hidden, value_hidden = args.hidden_size, args.value_hidden_size
         self.actor_torso = nn.Sequential(
             layer_init(nn.Linear(obs_dim, hidden)), nn.Tanh(), layer_init(nn.Linear(hidden, hidden)), nn.Tanh()
         )
         self.head = make_head(args, hidden, action_dim)
         self.critic = nn.Sequential(
-            layer_init(nn.Linear(obs_dim, value_hidden)),
-            nn.Tanh(),
-            layer_init(nn.Linear(value_hidden, value_hidden)),
-            nn.Tanh(),
-            layer_init(nn.Linear(value_hidden, 1), std=1.0),
-        )
+            layer_init(nn.Linear(obs_dim, value_hidden)), nn.Tanh(), layer_init(nn.Linear(value_hidden, value_hidden)),
+            nn.Tanh(), layer_init(nn.Linear(value_hidden, 1), std=1.0),
+        )  # fmt: skip
 
     def distribution(self, obs: torch.Tensor) -> Distribution:
         return self.head(self.actor_torso(obs))
-
-    def to_unit_action(self, sample: torch.Tensor) -> torch.Tensor:
-        """A sample of the distribution as an action in [-1, 1]^D."""
-        return self.head.to_unit_action(sample)
 
     def deterministic_action(self, obs: torch.Tensor) -> torch.Tensor:
         """The evaluation action in [-1, 1]^D: mean (gaussian, beta) or modal bin (discrete)."""
@@ -465,22 +457,278 @@ class Agent(nn.Module):
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         return self.critic(obs).squeeze(-1)
 
-    def diagnostics(self, obs: torch.Tensor) -> dict[str, float]:
-        return self.head.diagnostics(self.actor_torso(obs))
-
 
 # ============================== end of policy heads ===================================
 
 
-# ======================================================================================
-# Environments, normalization, evaluation, checkpoints. This block (down to the "end of
-# run bookkeeping" line) is also copied verbatim into every training script and kept
+# K-FAC (Martens & Grosse 2015) as ACKTR uses it (Wu et al. 2017); the equations are in the
+# module docstring.
+
+
+def eigen(matrix: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eigenvalues (clamped at 0: A and G are positive semi-definite, rounding is not) and
+    eigenvectors of a symmetric factor, computed in float64 for stability."""
+    values, vectors = torch.linalg.eigh(matrix.double())
+    return values.clamp(min=0.0).to(matrix.dtype), vectors.to(matrix.dtype)
+
+
+def kronecker_precondition(grad: torch.Tensor, eigen_a: tuple, eigen_g: tuple, damping: float) -> torch.Tensor:
+    """V = Q_G [(Q_G^T dW Q_A) / (d_G d_A^T + damping)] Q_A^T for dW of shape (out, in + 1).
+    With column-major vec, vec(G X A) = (A kron G) vec(X) and A kron G = (Q_A kron Q_G)
+    diag(d_A kron d_G) (Q_A kron Q_G)^T, so vec(V) = (A kron G + damping I)^-1 vec(dW)
+    exactly: the damping is added to each eigenvalue product (not factored Tikhonov)."""
+    (d_a, q_a), (d_g, q_g) = eigen_a, eigen_g
+    rotated = q_g.T @ grad @ q_a
+    return q_g @ (rotated / (d_g[:, None] * d_a[None, :] + damping)) @ q_a.T
+
+
+def trust_region_scale(gradient_dot: float, lr: float, kl_clip: float) -> float:
+    """nu = min(1, sqrt(kl_clip / (lr^2 sum <V, dW>))). The step lr nu V then satisfies
+    lr^2 nu^2 dW^T F^-1 dW <= kl_clip, so its quadratic KL estimate
+    0.5 (lr nu V)^T F (lr nu V) = 0.5 lr^2 nu^2 sum <V, dW> is at most kl_clip / 2."""
+    if not gradient_dot > 0:  # a zero gradient: nothing to scale
+        return 1.0
+    return min(1.0, math.sqrt(kl_clip / (lr**2 * gradient_dot)))
+
+
+def quadratic_kl(gradient_dot: float, lr: float, nu: float) -> float:
+    """0.5 (lr nu V)^T F (lr nu V) with F V = dW: the KL the Fisher predicts for the step."""
+    return 0.5 * lr**2 * nu**2 * gradient_dot
+
+
+class KFAC:
+    """K-FAC natural-gradient steps in a KL trust region for the parameters of `modules`. Each
+    Linear layer (all have a bias here) gets the Kronecker-factored preconditioner; any other
+    parameter (the gaussian head's log-std, a learned temperature's rho) gets the plain
+    gradient, an identity Fisher block, but enters the same sum <V, dW>, so one nu bounds the
+    whole step. Per update:
+
+        with kfac.fisher_pass():      # the factors change here, and only here
+            fisher_loss.backward()    # a batch mean of per-sample terms
+        zero the grads; loss.backward(); kfac.step()
+
+    The momentum update, buffer = m buffer + nu V and parameter -= lr (1 - m) buffer, moves a
+    steady run of equal gradients by lr nu V: the step the trust region bounds."""
+
+    def __init__(self, modules, lr, kl_clip, damping, stat_decay=0.99, momentum=0.9, eigen_every=2):
+        self.lr, self.kl_clip, self.damping = lr, kl_clip, damping
+        self.stat_decay, self.momentum, self.eigen_every = stat_decay, momentum, eigen_every
+        self.layers = [layer for module in modules for layer in module.modules() if isinstance(layer, nn.Linear)]
+        in_layers = {id(p) for layer in self.layers for p in (layer.weight, layer.bias)}
+        self.other_params = [p for module in modules for p in module.parameters() if id(p) not in in_layers]
+        self.params = [p for layer in self.layers for p in (layer.weight, layer.bias)] + self.other_params
+        self.momentum_buffers = [torch.zeros_like(p) for p in self.params]
+        self.factors: list[tuple[torch.Tensor, torch.Tensor]] = []  # (A, G) per layer, after the first pass
+        self.eigenbases: list[tuple[tuple, tuple]] = []  # (eigen(A), eigen(G)) per layer
+        self.fisher_passes = 0
+
+    @contextlib.contextmanager
+    def fisher_pass(self):
+        """Record every layer's input a (with the ones column) and the gradient g of the loss
+        at its output during the forward and backward run inside this block, then fold them
+        into the running factors. The hooks live only inside the block: rollouts and ordinary
+        backward passes leave the factors alone."""
+        inputs, grads = [[] for _ in self.layers], [[] for _ in self.layers]
+
+        def record(index, layer, args, output):
+            x = args[0].detach()
+            inputs[index].append(torch.cat([x, torch.ones_like(x[:, :1])], dim=1))
+            # the loss is a batch mean: times the batch size gives each sample's own gradient
+            # (the hook returns None, so the gradient itself flows on unchanged)
+            output.register_hook(lambda g: grads[index].append(g * g.shape[0]))
+
+        hooks = [layer.register_forward_hook(partial(record, index)) for index, layer in enumerate(self.layers)]
+        try:
+            yield
+        finally:
+            for hook in hooks:
+                hook.remove()
+        new = []
+        for layer_inputs, layer_grads in zip(inputs, grads, strict=True):
+            a, g = torch.cat(layer_inputs), torch.cat(layer_grads)
+            new.append((a.T @ a / len(a), g.T @ g / len(g)))
+        if self.factors:  # running averages; the first pass sets them, with no bias toward 0
+            d = self.stat_decay
+            new = [(d * A + (1 - d) * a, d * G + (1 - d) * g) for (A, G), (a, g) in zip(self.factors, new, strict=True)]
+        self.factors = new
+        if self.fisher_passes % self.eigen_every == 0:
+            self.eigenbases = [(eigen(A), eigen(G)) for A, G in self.factors]
+        self.fisher_passes += 1
+
+    def step(self, iteration: int = 0) -> dict[str, float]:
+        """One trust-region step from the .grad fields; returns nu and the step's quadratic KL."""
+        directions = []
+        for layer, (eigen_a, eigen_g) in zip(self.layers, self.eigenbases, strict=True):
+            grad = torch.cat([layer.weight.grad, layer.bias.grad[:, None]], dim=1)  # dW of (W | b)
+            direction = kronecker_precondition(grad, eigen_a, eigen_g, self.damping)
+            directions += [direction[:, :-1], direction[:, -1]]
+        directions += [p.grad for p in self.other_params]  # identity Fisher block: V = dW
+        gradient_dot = sum((v * p.grad).sum() for v, p in zip(directions, self.params, strict=True))
+        check_finite(iteration, natural_gradient=gradient_dot)
+        gradient_dot = gradient_dot.item()
+        nu = trust_region_scale(gradient_dot, self.lr, self.kl_clip)
+        with torch.no_grad():
+            for p, v, buffer in zip(self.params, directions, self.momentum_buffers, strict=True):
+                buffer.mul_(self.momentum).add_(v, alpha=nu)
+                p.sub_(buffer, alpha=self.lr * (1.0 - self.momentum))
+        return {"nu": nu, "gradient_dot": gradient_dot, "quadratic_kl": quadratic_kl(gradient_dot, self.lr, nu)}
+
+    def state_dict(self) -> dict:
+        """What a resumed run continues from: step size, factors, eigenbases, momentum, pass count."""
+        return {"lr": self.lr, "factors": self.factors, "eigenbases": self.eigenbases,
+                "momentum_buffers": self.momentum_buffers, "fisher_passes": self.fisher_passes}  # fmt: skip
+
+    def load_state_dict(self, state: dict) -> None:
+        def to_device(tree):  # checkpoints load onto the CPU; the tensors sit in nested lists and tuples
+            if isinstance(tree, torch.Tensor):
+                return tree.to(self.params[0].device)
+            return type(tree)(to_device(item) for item in tree)
+
+        self.lr, self.fisher_passes = state["lr"], state["fisher_passes"]
+        self.factors, self.eigenbases = to_device(state["factors"]), to_device(state["eigenbases"])
+        self.momentum_buffers = to_device(state["momentum_buffers"])
+
+
+def fisher_loss(agent: Agent, obs: torch.Tensor) -> torch.Tensor:
+    """The loss whose per-sample gradients give the Fisher factors (Wu et al. 2017, sec. 3.1):
+    -log pi(a~ | s) of actions a~ sampled from the current policy (detached samples), plus
+    the Gauss-Newton term of the critic, 0.5 (v - (v + e))^2 with e ~ N(0, 1) detached: the
+    Fisher of a unit-variance Gaussian over the value, so that G = E[J J^T] for the critic.
+    Actor and critic are separate networks, so each term reaches only its own layers."""
+    dist = agent.distribution(obs)
+    sampled = dist.sample()
+    value = agent.value(obs)
+    noisy_target = (value + torch.randn_like(value)).detach()
+    return -dist.log_prob(sampled).mean() + 0.5 * ((value - noisy_target) ** 2).mean()
+
+
+def adapt_step_size(lr: float, measured_kl: float, kl_target: float) -> float:
+    """The step-size rule of continuous-control ACKTR: shrink after a step that overshot the
+    target KL by 2x, grow after one that stayed below half of it."""
+    if measured_kl > 2.0 * kl_target:
+        lr /= 1.5
+    elif measured_kl < 0.5 * kl_target:
+        lr *= 1.5
+    return min(max(lr, 1e-4), 10.0)
+
+
+def check_args(args: Args) -> None:
+    """Every setting ACKTR cannot use, as one line (tyro already rejects unknown choices)."""
+    check_run_args(args)
+    check_positive(args, "learning_rate", "kl_clip", "value_learning_rate", "value_kl_clip", "damping", "eigen_every")
+    for name in ("stat_decay", "momentum"):
+        if not 0 <= getattr(args, name) < 1:
+            raise UsageError(f"--{name.replace('_', '-')} must lie in [0, 1) (got {getattr(args, name)})")
+    if args.value_iterations < 0:
+        raise UsageError(f"--value-iterations must not be negative (got {args.value_iterations})")
+
+
+def train(args: Args) -> dict:
+    # --- set-up: environments, agent, one K-FAC optimizer each for actor and critic; with
+    # --resume, their saved state (factors, eigenbases, momentum and the adapted step size) ---
+    check_args(args)
+    device = setup_torch(args)
+    envs, eval_env = make_vector_env(args), make_env(args.env_id)
+    obs_dim, action_dim = eval_env.observation_space.shape[0], eval_env.action_space.shape[0]
+    agent = Agent(obs_dim, action_dim, args).to(device)
+    normalizer = Normalizer(obs_dim, args.num_envs, args.gamma)
+    kfac = dict(damping=args.damping, stat_decay=args.stat_decay, momentum=args.momentum, eigen_every=args.eigen_every)
+    actor_kfac = KFAC([agent.actor_torso, agent.head], args.learning_rate, args.kl_clip, **kfac)
+    critic_kfac = KFAC([agent.critic], args.value_learning_rate, args.value_kl_clip, **kfac)
+    run, start_iteration, global_step, saved = start_run(args, agent, normalizer)
+    if saved:
+        actor_kfac.load_state_dict(saved["actor"])
+        critic_kfac.load_state_dict(saved["critic"])
+    batch_size = args.num_envs * args.num_steps
+    num_iterations = args.total_timesteps // batch_size
+    raw_obs, _ = envs.reset(seed=args.seed + global_step)  # a resumed run starts fresh episodes
+    next_obs = torch.as_tensor(normalizer.observation(raw_obs, update=True), device=device)
+
+    for iteration in range(start_iteration + 1, num_iterations + 1):
+        # --- rollout (a time limit bootstraps r + gamma V(s_T)), then GAE advantages ---
+        # (lambda 0.97 as in continuous-control ACKTR; --gae-lambda 1 gives the n-step returns
+        # of its Atari version)
+        rollout, episodes = collect_rollout(agent, envs, normalizer, next_obs, args.num_steps, args.gamma)
+        next_obs, global_step = rollout.next_obs, global_step + batch_size
+        batch = compute_gae(agent, rollout, args.gamma, args.gae_lambda)
+        advantages = batch.advantages
+        if args.norm_adv:
+            advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+
+        # --- 1. Fisher pass: refresh the Kronecker factors of actor and critic ---
+        # The Fisher is the expected outer product of the score of the model's OWN samples, so
+        # the loss uses actions drawn now from pi, not the rollout's actions or advantages
+        # (Martens & Grosse 2015, sec. 5; Wu et al. 2017, sec. 3.1).
+        agent.zero_grad()
+        with actor_kfac.fisher_pass(), critic_kfac.fisher_pass():
+            sampled_fisher_loss = fisher_loss(agent, batch.obs)
+            check_finite(iteration, fisher_loss=sampled_fisher_loss)
+            sampled_fisher_loss.backward()
+
+        # --- 2. policy step ---
+        # One natural-gradient step on -A log pi (the gradient of the surrogate E[ratio A] at
+        # ratio 1) inside the KL trust region; then the step size follows the KL the step
+        # really made, which the quadratic model only predicts.
+        with torch.no_grad():
+            old_dist = agent.distribution(batch.obs)
+        agent.zero_grad()
+        dist = agent.distribution(batch.obs)
+        entropy_loss = dist.entropy().mean()
+        policy_loss = -(advantages * dist.log_prob(batch.samples)).mean()
+        check_finite(iteration, policy_loss=policy_loss, entropy=entropy_loss)
+        (policy_loss - args.ent_coef * entropy_loss).backward()
+        actor_step = actor_kfac.step(iteration)
+        with torch.no_grad():
+            new_dist = agent.distribution(batch.obs)
+            measured_kl = kl_divergence(old_dist, new_dist).mean()
+            log_ratio = new_dist.log_prob(batch.samples) - batch.logprobs
+            approx_kl = ((log_ratio.exp() - 1) - log_ratio).mean()  # k3, as in ppo_unimodal.py
+        check_finite(iteration, measured_kl=measured_kl)
+        policy_lr = actor_kfac.lr
+        if args.adaptive_lr:
+            actor_kfac.lr = adapt_step_size(actor_kfac.lr, measured_kl.item(), args.kl_clip)
+
+        # --- 3. critic ---
+        # Gauss-Newton steps on the squared error: the Fisher of N(v, 1), so the trust region
+        # bounds the KL between N(v_old, 1) and N(v_new, 1), i.e. the mean squared value change.
+        critic_step = {"nu": float("nan"), "quadratic_kl": float("nan")}
+        value_loss = 0.5 * ((agent.value(batch.obs) - batch.returns) ** 2).mean()  # logged when no step is taken
+        for _ in range(args.value_iterations):
+            agent.zero_grad()
+            value_loss = 0.5 * ((agent.value(batch.obs) - batch.returns) ** 2).mean()
+            check_finite(iteration, value_loss=value_loss)
+            value_loss.backward()
+            critic_step = critic_kfac.step(iteration)
+
+        # --- log, evaluate, checkpoint ---
+        scalars = {
+            "charts/learning_rate": policy_lr,
+            "losses/value_loss": value_loss.item(),
+            "losses/policy_loss": policy_loss.item(),
+            "losses/entropy": entropy_loss.item(),
+            "losses/approx_kl": approx_kl.item(),
+            "acktr/kl": measured_kl.item(),
+            "acktr/nu": actor_step["nu"],
+            "acktr/quadratic_kl": actor_step["quadratic_kl"],
+            "acktr/value_nu": critic_step["nu"],
+            "acktr/value_quadratic_kl": critic_step["quadratic_kl"],
+        }
+        end_iteration(run, agent, normalizer, eval_env, batch, episodes, scalars, iteration, num_iterations,
+                      global_step, {"actor": actor_kfac.state_dict(), "critic": critic_kfac.state_dict()})  # fmt: skip
+
+    algorithm_state = {"actor": actor_kfac.state_dict(), "critic": critic_kfac.state_dict()}
+    return finish_run(run, agent, normalizer, eval_env, envs, global_step, algorithm_state)
+
+
+# Rollouts, environments, normalization, evaluation, checkpoints. This block (down to
+# the "end of run helpers" line) is copied verbatim into every training script and kept
 # identical by tests/test_copies.py: the three algorithms share it to the letter.
 # ======================================================================================
 
 
 class NonFiniteError(Exception):
-    """A loss or gradient became NaN or infinite: the run stops, keeping its last good checkpoint."""
+    """A loss or gradient became NaN or infinite, or a checkpoint could not be written: the
+    run stops with status 1 and keeps its last good checkpoint."""
 
 
 def check_finite(iteration: int, **quantities: torch.Tensor) -> None:
@@ -489,29 +737,49 @@ def check_finite(iteration: int, **quantities: torch.Tensor) -> None:
             raise NonFiniteError(f"non-finite {name.replace('_', ' ')} at iteration {iteration}")
 
 
+def check_run_args(args) -> None:
+    """The settings all training scripts share: the head, the budget, evaluation and saving."""
+    check_policy_args(args)
+    check_positive(args, "total_timesteps", "num_envs", "num_steps", "torch_threads", "hidden_size",
+                   "value_hidden_size", "eval_episodes", "final_eval_episodes", "save_every")  # fmt: skip
+    if args.eval_every < 0:
+        raise UsageError(f"--eval-every must not be negative (got {args.eval_every})")
+    if args.total_timesteps < args.num_envs * args.num_steps:
+        raise UsageError(f"--total-timesteps ({args.total_timesteps}) is below one rollout ({args.num_envs * args.num_steps} steps)")  # fmt: skip
+
+
+def setup_torch(args) -> torch.device:
+    """Threads and seeds; the device the networks run on, said aloud when --cuda cannot be had."""
+    torch.set_num_threads(args.torch_threads)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    if args.cuda and not torch.cuda.is_available():
+        print("--cuda: no CUDA device is available, running on the CPU")
+    return torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+
+
 def make_env(env_id: str, render_mode: str | None = None) -> gym.Env:
     """One environment whose actions are expressed in [-1, 1]^D (rescaled to its Box bounds)."""
     try:
         env = gym.make(env_id, render_mode=render_mode)
     except gym.error.Error as error:
         raise UsageError(f"cannot make environment {env_id!r}: {error}") from None
-    if not isinstance(env.action_space, gym.spaces.Box):
-        raise UsageError(f"{env_id} has a {type(env.action_space).__name__} action space; only Box is supported")
-    if not (np.isfinite(env.action_space.low).all() and np.isfinite(env.action_space.high).all()):
-        raise UsageError(f"{env_id} has unbounded actions; the heads need finite Box bounds")
+    space = env.action_space
+    if not isinstance(space, gym.spaces.Box) or not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):
+        raise UsageError(f"{env_id} has the action space {space}; the heads need a bounded Box")
     if not isinstance(env.observation_space, gym.spaces.Box) or len(env.observation_space.shape) != 1:
         raise UsageError(f"{env_id} must have a flat Box observation space (got {env.observation_space})")
-    bound = np.ones(env.action_space.shape, dtype=np.float32)
-    return gym.wrappers.RescaleAction(env, -bound, bound)
+    return gym.wrappers.RescaleAction(env, -np.ones(space.shape, np.float32), np.ones(space.shape, np.float32))
 
 
-def make_vector_env(args) -> gym.vector.SyncVectorEnv:
+def make_vector_env(args) -> gym.vector.VectorEnv:
     # SAME_STEP autoreset: the step that ends an episode already returns the next episode's
     # first observation, and the final one in infos["final_obs"]. (Gymnasium 1.x defaults to
     # NEXT_STEP, where the step after a done is a fake reset transition with reward 0.)
-    make_envs = [lambda: make_env(args.env_id) for _ in range(args.num_envs)]
     make_env(args.env_id).close()  # a bad id fails here with a clear message
-    return gym.vector.SyncVectorEnv(make_envs, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    mode = gym.vector.AutoresetMode.SAME_STEP
+    envs = gym.vector.SyncVectorEnv([lambda: make_env(args.env_id)] * args.num_envs, autoreset_mode=mode)
+    return gym.wrappers.vector.RecordEpisodeStatistics(envs)  # undiscounted returns in infos["episode"]
 
 
 class RunningMeanStd:
@@ -530,12 +798,6 @@ class RunningMeanStd:
             self.var * self.count + batch_var * batch_count + delta**2 * self.count * batch_count / total
         ) / total
         self.count = total
-
-    def state_dict(self) -> dict:
-        return {"mean": self.mean.copy(), "var": self.var.copy(), "count": self.count}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.mean, self.var, self.count = state["mean"].copy(), state["var"].copy(), state["count"]
 
 
 class Normalizer:
@@ -562,232 +824,60 @@ class Normalizer:
         return np.clip(reward / np.sqrt(self.return_stats.var + 1e-8), -self.clip, self.clip).astype(np.float32)
 
     def state_dict(self) -> dict:
-        return {
-            "obs": self.obs_stats.state_dict(),
-            "return": self.return_stats.state_dict(),
-            "discounted_return": self.discounted_return.copy(),
-        }
+        return {"obs": vars(self.obs_stats).copy(), "return": vars(self.return_stats).copy()}
 
     def load_state_dict(self, state: dict) -> None:
-        self.obs_stats.load_state_dict(state["obs"])
-        self.return_stats.load_state_dict(state["return"])
-        self.discounted_return = state["discounted_return"].copy()
+        vars(self.obs_stats).update(state["obs"])
+        vars(self.return_stats).update(state["return"])
 
 
-class EpisodeTracker:
-    """Undiscounted return and length of the running episode of each environment."""
+@dataclass
+class Rollout:
+    """num_steps steps of every environment, each tensor of shape (num_steps, num_envs, ...);
+    samples are stored as float (bin indices are exact in float32)."""
 
-    def __init__(self, num_envs: int):
-        self.returns, self.lengths = np.zeros(num_envs), np.zeros(num_envs, dtype=np.int64)
-        self.recent = deque(maxlen=20)
-
-    def step(self, reward: np.ndarray, episode_end: np.ndarray) -> list[tuple[float, int]]:
-        self.returns += reward
-        self.lengths += 1
-        if not episode_end.any():
-            return []
-        finished = [(float(self.returns[i]), int(self.lengths[i])) for i in np.flatnonzero(episode_end)]
-        self.recent.extend(episode_return for episode_return, _ in finished)
-        self.returns[episode_end], self.lengths[episode_end] = 0.0, 0
-        return finished
-
-    def state_dict(self) -> dict:
-        return {"returns": self.returns.copy(), "lengths": self.lengths.copy(), "recent": list(self.recent)}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.returns, self.lengths = state["returns"].copy(), state["lengths"].copy()
-        self.recent.clear()
-        self.recent.extend(state["recent"])
+    obs: torch.Tensor
+    samples: torch.Tensor
+    logprobs: torch.Tensor
+    values: torch.Tensor
+    rewards: torch.Tensor
+    episode_ends: torch.Tensor
+    next_obs: torch.Tensor  # where the next rollout starts
 
 
-def evaluate(agent: Agent, normalizer: Normalizer, env: gym.Env, episodes: int, seed: int, device) -> list[float]:
-    """Deterministic actions, frozen normalization statistics, fixed episode seeds: the result
-    depends on the agent and the statistics only, not on the history of the run."""
-    returns = []
-    for episode in range(episodes):
-        obs, _ = env.reset(seed=seed + 10_000 + episode)
-        episode_return, done = 0.0, False
-        while not done:
-            obs_tensor = torch.as_tensor(normalizer.observation(obs[None], update=False), device=device)
+def collect_rollout(agent, envs, normalizer, obs, num_steps: int, gamma: float) -> tuple[Rollout, list]:
+    """num_steps steps of every environment with actions sampled from the current policy, and
+    the (return, length) of each episode that ended meanwhile."""
+    device, columns, episodes = obs.device, [], []
+    for _step in range(num_steps):
+        with torch.no_grad():
+            dist = agent.distribution(obs)
+            sample = dist.sample()
+            logprob, value = dist.log_prob(sample), agent.value(obs)
+        raw_obs, reward, terminated, truncated, infos = envs.step(agent.head.to_unit_action(sample).cpu().numpy())
+        episode_end = terminated | truncated
+        scaled_reward = normalizer.reward(reward, episode_end)
+        next_obs = torch.as_tensor(normalizer.observation(raw_obs, update=True), device=device)
+        # A time limit is not a terminal state: bootstrap with the value of the final
+        # observation, r + gamma V(s_T), and cut the advantage chain there as for any end.
+        truncated_only = truncated & ~terminated
+        if truncated_only.any():
+            final_obs = normalizer.observation(np.stack(infos["final_obs"][truncated_only]), update=False)
             with torch.no_grad():
-                action = agent.deterministic_action(obs_tensor)[0].cpu().numpy()
-            obs, reward, terminated, truncated, _ = env.step(action)
-            episode_return += float(reward)
-            done = terminated or truncated
-        returns.append(episode_return)
-    return returns
-
-
-def record_video(agent: Agent, normalizer: Normalizer, args, run_dir: str, device) -> None:
-    """One deterministic episode to <run>/videos; optional, since rendering needs moviepy and a
-    headless OpenGL backend (e.g. MUJOCO_GL=egl or osmesa) that a machine may not have."""
-    try:
-        env = gym.wrappers.RecordVideo(make_env(args.env_id, render_mode="rgb_array"), os.path.join(run_dir, "videos"))
-        evaluate(agent, normalizer, env, 1, args.seed, device)
-        env.close()
-        print(f"video written to {os.path.join(run_dir, 'videos')}")
-    except Exception as error:  # noqa: BLE001 - any rendering failure only skips the video
-        print(f"video skipped: {type(error).__name__}: {error} (needs moviepy and MUJOCO_GL=egl or osmesa)")
-
-
-def env_state(env: gym.Env) -> dict:
-    """What an exact resume needs of one environment: its random generator, the time-limit
-    step counter and, for MuJoCo, the full integration state (positions, velocities, warm start)."""
-    base, state = env.unwrapped, {}
-    state["np_random"] = base.np_random.bit_generator.state
-    wrapper = env
-    while isinstance(wrapper, gym.Wrapper):
-        if isinstance(wrapper, gym.wrappers.TimeLimit):
-            state["elapsed_steps"] = wrapper._elapsed_steps
-        wrapper = wrapper.env
-    if hasattr(base, "model") and hasattr(base, "data"):
-        import mujoco
-
-        spec = mujoco.mjtState.mjSTATE_INTEGRATION
-        buffer = np.empty(mujoco.mj_stateSize(base.model, spec))
-        mujoco.mj_getState(base.model, base.data, buffer, spec)
-        state["mujoco"] = buffer
-    return state
-
-
-def load_env_state(env: gym.Env, state: dict) -> None:
-    base = env.unwrapped
-    base.np_random.bit_generator.state = state["np_random"]
-    wrapper = env
-    while isinstance(wrapper, gym.Wrapper):
-        if isinstance(wrapper, gym.wrappers.TimeLimit):
-            wrapper._elapsed_steps = state["elapsed_steps"]
-        wrapper = wrapper.env
-    if "mujoco" in state:
-        import mujoco
-
-        mujoco.mj_setState(base.model, base.data, state["mujoco"], mujoco.mjtState.mjSTATE_INTEGRATION)
-        mujoco.mj_forward(base.model, base.data)
-
-
-# Settings a checkpoint must share with the run that loads it: they shape the networks,
-# the environments, or the meaning of the saved statistics.
-CHECKPOINT_KEYS = (
-    "env_id", "num_envs", "policy", "num_bins", "tau", "learn_tau", "tau_min", "tau_max",
-    "unimodal_variant", "hidden_size", "value_hidden_size",
-)  # fmt: skip
-
-
-def save_checkpoint(path: str, state: dict) -> None:
-    """Write to a temporary file and rename it over the old one: a crash mid-write never
-    leaves a truncated checkpoint."""
-    temporary = f"{path}.tmp"
-    torch.save(state, temporary)
-    os.replace(temporary, path)
-
-
-def load_checkpoint(path: str, args=None) -> dict:
-    """Load a checkpoint of this script; with args, also check it matches the run's settings."""
-    if not os.path.isfile(path):
-        raise UsageError(f"checkpoint {path!r} does not exist")
-    try:
-        # our own pickled file (numpy arrays, RNG states): load only checkpoints you trust
-        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as error:  # noqa: BLE001 - any unreadable file gets the same one-line error
-        raise UsageError(f"cannot read checkpoint {path!r}: {type(error).__name__}") from None
-    if not isinstance(checkpoint, dict) or checkpoint.get("algorithm") != ALGORITHM:
-        found = checkpoint.get("algorithm") if isinstance(checkpoint, dict) else None
-        raise UsageError(f"{path!r} is not a checkpoint of {ALGORITHM}_unimodal.py (found {found!r})")
-    if args is not None:
-        saved = checkpoint["args"]
-        different = [key for key in CHECKPOINT_KEYS if saved.get(key) != getattr(args, key)]
-        if different:
-            detail = ", ".join(
-                f"--{key.replace('_', '-')} {saved.get(key)} (given {getattr(args, key)})" for key in different
-            )
-            raise UsageError(f"checkpoint {path!r} was saved with other settings: {detail}")
-    return checkpoint
-
-
-def rng_state() -> dict:
-    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
-
-
-def load_rng_state(state: dict) -> None:
-    torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])
-
-
-class InterruptFlag:
-    """The first Ctrl-C asks the run to stop at the end of the current iteration, where its
-    state is consistent and can be saved; a second Ctrl-C stops at once."""
-
-    def __init__(self):
-        self.requested = False
-        self.previous_handler = signal.signal(signal.SIGINT, self._handle)
-
-    def restore(self):
-        signal.signal(signal.SIGINT, self.previous_handler)
-
-    def _handle(self, signum, frame):
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-        print("\ninterrupt: stopping after this iteration (Ctrl-C again to stop now)", flush=True)
-
-
-def run_directory(args) -> str:
-    name = args.run_name or f"{args.env_id}__{ALGORITHM}__{args.policy}__{args.seed}__{int(time.time())}"
-    path = os.path.join(args.output_dir, name)
-    os.makedirs(path, exist_ok=True)
-    return path
-
-
-def progress_line(
-    iteration: int, num_iterations: int, global_step: int, recent, last_eval, steps_per_second, eta
-) -> str:
-    recent_text = f"{np.mean(recent):9.1f}" if recent else "        -"
-    eval_text = f"{last_eval:9.1f}" if last_eval is not None else "        -"
-    eta_text = time.strftime("%H:%M:%S", time.gmtime(eta))
-    return (
-        f"iter {iteration:5d}/{num_iterations} | step {global_step:9d} | return {recent_text} | "
-        f"eval {eval_text} | {steps_per_second:6.0f} steps/s | ETA {eta_text}"
-    )
-
-
-def write_summary(
-    run_dir: str, args, returns: list[float], global_step: int, train_seconds: float, wall_seconds: float
-):
-    summary = {
-        "args": asdict(args),
-        "algorithm": ALGORITHM,
-        "global_step": global_step,
-        "final_eval_mean": float(np.mean(returns)),
-        "final_eval_std": float(np.std(returns)),
-        "final_eval_returns": returns,
-        "steps_per_second": global_step / max(train_seconds, 1e-9),
-        "wall_time_seconds": wall_seconds,
-    }
-    with open(os.path.join(run_dir, "summary.json"), "w") as file:
-        json.dump(summary, file, indent=2)
-    return summary
-
-
-def evaluate_checkpoint(args) -> None:
-    """--eval-checkpoint: rebuild the agent with the checkpoint's own settings and evaluate it."""
-    checkpoint = load_checkpoint(args.eval_checkpoint)
-    saved = Args(**checkpoint["args"])
-    env = make_env(saved.env_id)
-    agent = Agent(env.observation_space.shape[0], env.action_space.shape[0], saved)
-    agent.load_state_dict(checkpoint["agent"])
-    normalizer = Normalizer(env.observation_space.shape[0], saved.num_envs, saved.gamma)
-    normalizer.load_state_dict(checkpoint["normalizer"])
-    returns = evaluate(agent, normalizer, env, args.final_eval_episodes, saved.seed, "cpu")
-    print(
-        f"{saved.env_id} {saved.policy} after {checkpoint['global_step']} steps: "
-        f"eval return {np.mean(returns):.1f} +- {np.std(returns):.1f} over {len(returns)} episodes"
-    )
+                final_value = agent.value(torch.as_tensor(final_obs, device=device)).cpu().numpy()
+            scaled_reward[truncated_only] += gamma * final_value
+        if "episode" in infos:
+            ended = infos["_episode"]
+            episodes += zip(infos["episode"]["r"][ended].tolist(), infos["episode"]["l"][ended].tolist(), strict=True)
+        rewards, ends = (torch.as_tensor(x, dtype=torch.float32, device=device) for x in (scaled_reward, episode_end))
+        columns.append((obs, sample.float(), logprob, value, rewards, ends))
+        obs = next_obs
+    return Rollout(*(torch.stack(column) for column in zip(*columns, strict=True)), next_obs=obs), episodes
 
 
 @dataclass
 class Batch:
-    """One rollout, flattened over (step, environment), with its advantages and returns."""
+    """One rollout flattened over (step, environment), with its advantages and returns."""
 
     obs: torch.Tensor
     samples: torch.Tensor
@@ -797,221 +887,237 @@ class Batch:
     returns: torch.Tensor
 
 
-def check_rollout_args(args) -> None:
-    if args.num_envs < 1 or args.num_steps < 1:
-        raise UsageError("--num-envs and --num-steps must be at least 1")
-    if args.total_timesteps < args.num_envs * args.num_steps:
-        raise UsageError(
-            f"--total-timesteps ({args.total_timesteps}) is below one rollout ({args.num_envs * args.num_steps} steps)"
-        )
+def compute_gae(agent, rollout: Rollout, gamma: float, gae_lambda: float) -> Batch:
+    """Generalized advantage estimation (Schulman et al. 2016). With SAME_STEP autoreset the
+    value after an episode end belongs to the next episode, so it is masked out, never mixed in."""
+    with torch.no_grad():
+        following_value = agent.value(rollout.next_obs)
+    advantages, last_advantage = torch.zeros_like(rollout.rewards), torch.zeros_like(following_value)
+    for t in reversed(range(len(rollout.rewards))):
+        not_end = 1.0 - rollout.episode_ends[t]
+        delta = rollout.rewards[t] + gamma * following_value * not_end - rollout.values[t]
+        last_advantage = delta + gamma * gae_lambda * not_end * last_advantage
+        advantages[t], following_value = last_advantage, rollout.values[t]
+    flat = [x.flatten(0, 1) for x in (rollout.obs, rollout.samples, rollout.logprobs, rollout.values, advantages)]
+    return Batch(*flat, returns=flat[3] + flat[4])
 
 
-class TrainingRun:
-    """What every algorithm's training loop shares: seeding, environments, the agent,
-    normalization, rollouts with GAE, logging, evaluation, checkpoints, Ctrl-C and the summary.
-    An algorithm builds its optimizer(s) from run.agent, tells the run how to save and load
-    them (checkpoint_with), then for each iteration: collect_rollout, advantages, its own update,
-    end_iteration; and finally finish."""
-
-    def __init__(self, args):
-        check_policy_args(args)
-        check_rollout_args(args)
-        self.args = args
-        torch.set_num_threads(args.torch_threads)
-        self.device = torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
-        self.batch_size = args.num_envs * args.num_steps
-        self.num_iterations = args.total_timesteps // self.batch_size
-        self.saved = load_checkpoint(args.resume, args) if args.resume else None
-        random.seed(args.seed)
-        np.random.seed(args.seed)
-        torch.manual_seed(args.seed)
-
-        self.envs, self.eval_env = make_vector_env(args), make_env(args.env_id)
-        self.obs_dim = self.envs.single_observation_space.shape[0]
-        self.action_dim = self.envs.single_action_space.shape[0]
-        self.agent = Agent(self.obs_dim, self.action_dim, args).to(self.device)
-        self.normalizer = Normalizer(self.obs_dim, args.num_envs, args.gamma)
-        self.episodes = EpisodeTracker(args.num_envs)
-        raw_obs, _ = self.envs.reset(seed=args.seed)
-        self.next_obs = self.as_tensor(self.normalizer.observation(raw_obs, update=True))
-        self.iteration, self.global_step, self.train_seconds, self.last_eval = 0, 0, 0.0, None
-
-        # Rollout storage. Samples are stored as float (bin indices are exact in float32).
-        steps, envs = args.num_steps, args.num_envs
-        self.obs = torch.zeros((steps, envs, self.obs_dim), device=self.device)
-        self.samples = torch.zeros((steps, envs, self.action_dim), device=self.device)
-        self.logprobs, self.rewards, self.episode_ends, self.values = (
-            torch.zeros((steps, envs), device=self.device) for _ in range(4)
-        )
-        self.batch = None
-
-    def as_tensor(self, array: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(array, dtype=torch.float32, device=self.device)
-
-    def checkpoint_with(self, save_state, load_state) -> None:
-        """save_state() -> dict and load_state(dict): the algorithm's own part of a checkpoint.
-        With --resume, everything is restored here, the algorithm's part through load_state.
-        Then the log folder opens."""
-        self.save_algorithm_state = save_state
-        args, saved = self.args, self.saved
-        if saved is not None:
-            self.agent.load_state_dict(saved["agent"])
-            load_state(saved["algorithm_state"])
-            self.normalizer.load_state_dict(saved["normalizer"])
-            self.episodes.load_state_dict(saved["episodes"])
-            for env, state in zip(self.envs.envs, saved["env_states"], strict=True):
-                load_env_state(env, state)
-            self.next_obs = saved["next_obs"].to(self.device)
-            load_rng_state(saved["rng"])
-            self.iteration, self.global_step = saved["iteration"], saved["global_step"]
-            self.train_seconds, self.last_eval = saved["train_seconds"], saved["last_eval"]
-            print(f"resumed from {args.resume} at iteration {self.iteration} (step {self.global_step})")
-        resumed_in_place = args.resume and not args.run_name
-        self.run_dir = os.path.dirname(os.path.abspath(args.resume)) if resumed_in_place else run_directory(args)
-        self.checkpoint_path = os.path.join(self.run_dir, "checkpoint.pt")
-        from torch.utils.tensorboard import SummaryWriter  # imported here: importing the heads stays light
-
-        self.writer = SummaryWriter(self.run_dir)
-        table = "\n".join(f"|{key}|{value}|" for key, value in asdict(args).items())
-        self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
-        self.interrupt = InterruptFlag()
-        self.wall_start = time.time()
-
-    def state(self) -> dict:
-        return {
-            "algorithm": ALGORITHM,
-            "args": asdict(self.args),
-            "agent": self.agent.state_dict(),
-            "algorithm_state": self.save_algorithm_state(),
-            "normalizer": self.normalizer.state_dict(),
-            "episodes": self.episodes.state_dict(),
-            "env_states": [env_state(env) for env in self.envs.envs],
-            "next_obs": self.next_obs.cpu(),
-            "rng": rng_state(),
-            "iteration": self.iteration,
-            "global_step": self.global_step,
-            "train_seconds": self.train_seconds,
-            "last_eval": self.last_eval,
-        }
-
-    def iterations(self):
-        """The iteration numbers still to run; the time between one and the next counts as training."""
-        for iteration in range(self.iteration + 1, self.num_iterations + 1):
-            self.iteration, self.iteration_start = iteration, time.time()
-            yield iteration
-
-    def collect_rollout(self) -> None:
-        """num_steps steps of every environment with actions sampled from the current policy."""
-        agent, normalizer, args = self.agent, self.normalizer, self.args
-        for step in range(args.num_steps):
-            self.global_step += args.num_envs
-            self.obs[step] = self.next_obs
+def evaluate(agent: Agent, normalizer: Normalizer, env: gym.Env, episodes: int, seed: int) -> list[float]:
+    """Deterministic actions, frozen normalization statistics, fixed episode seeds: the result
+    depends on the agent and the statistics only, not on the history of the run."""
+    returns, device = [], next(agent.parameters()).device
+    for episode in range(episodes):
+        (obs, _), episode_return, done = env.reset(seed=seed + 10_000 + episode), 0.0, False
+        while not done:
+            obs_tensor = torch.as_tensor(normalizer.observation(obs[None], update=False), device=device)
             with torch.no_grad():
-                dist = agent.distribution(self.next_obs)
-                sample = dist.sample()
-                self.logprobs[step] = dist.log_prob(sample)
-                self.values[step] = agent.value(self.next_obs)
-            self.samples[step] = sample
-            raw_obs, reward, terminated, truncated, infos = self.envs.step(agent.to_unit_action(sample).cpu().numpy())
-            episode_end = terminated | truncated
-            for episode_return, episode_length in self.episodes.step(reward, episode_end):
-                self.writer.add_scalar("charts/episodic_return", episode_return, self.global_step)
-                self.writer.add_scalar("charts/episodic_length", episode_length, self.global_step)
-            scaled_reward = normalizer.reward(reward, episode_end)
-            self.next_obs = self.as_tensor(normalizer.observation(raw_obs, update=True))
-            # A time limit is not a terminal state: bootstrap with the value of the final
-            # observation, r + gamma V(s_T), and cut the advantage chain there as for any end.
-            truncated_only = truncated & ~terminated
-            if truncated_only.any():
-                final_obs = np.stack([infos["final_obs"][i] for i in np.flatnonzero(truncated_only)])
-                final_obs = self.as_tensor(normalizer.observation(final_obs, update=False))
-                with torch.no_grad():
-                    scaled_reward[truncated_only] += args.gamma * agent.value(final_obs).cpu().numpy()
-            self.rewards[step] = self.as_tensor(scaled_reward)
-            self.episode_ends[step] = self.as_tensor(episode_end)
-
-    def advantages(self, gae_lambda: float) -> Batch:
-        """Generalized advantage estimation (Schulman et al. 2016). With SAME_STEP autoreset the
-        value after an episode end belongs to the next episode, so it is masked out, never mixed in."""
-        gamma = self.args.gamma
-        with torch.no_grad():
-            following_value = self.agent.value(self.next_obs)
-            advantages = torch.zeros_like(self.rewards)
-            last_advantage = torch.zeros(self.args.num_envs, device=self.device)
-            for t in reversed(range(self.args.num_steps)):
-                not_end = 1.0 - self.episode_ends[t]
-                delta = self.rewards[t] + gamma * following_value * not_end - self.values[t]
-                last_advantage = delta + gamma * gae_lambda * not_end * last_advantage
-                advantages[t], following_value = last_advantage, self.values[t]
-        self.batch = Batch(
-            obs=self.obs.reshape(self.batch_size, self.obs_dim),
-            samples=self.samples.reshape(self.batch_size, self.action_dim),
-            logprobs=self.logprobs.reshape(-1),
-            values=self.values.reshape(-1),
-            advantages=advantages.reshape(-1),
-            returns=(advantages + self.values).reshape(-1),
-        )
-        return self.batch
-
-    def end_iteration(self, scalars: dict[str, float]) -> None:
-        """Log the algorithm's scalars and the shared ones, evaluate every --eval-every
-        iterations, print the progress line, and checkpoint (or stop, after a Ctrl-C)."""
-        args, batch, writer, step = self.args, self.batch, self.writer, self.global_step
-        with torch.no_grad():
-            diagnostics = self.agent.diagnostics(batch.obs)
-        self.train_seconds += time.time() - self.iteration_start
-        steps_per_second = step / max(self.train_seconds, 1e-9)
-        return_variance = batch.returns.var()
-        unexplained = (batch.returns - batch.values).var() / return_variance if return_variance > 0 else float("nan")
-        scalars = scalars | {"charts/SPS": steps_per_second, "losses/explained_variance": 1.0 - float(unexplained)}
-        for name, value in (scalars | {f"head/{name}": value for name, value in diagnostics.items()}).items():
-            writer.add_scalar(name, value, step)
-        if args.eval_every > 0 and self.iteration % args.eval_every == 0 and self.iteration < self.num_iterations:
-            self.last_eval = float(np.mean(self.evaluate(args.eval_episodes)))
-            writer.add_scalar("eval/episodic_return", self.last_eval, step)
-        eta = (self.num_iterations - self.iteration) * self.batch_size / steps_per_second
-        recent = self.episodes.recent
-        print(progress_line(self.iteration, self.num_iterations, step, recent, self.last_eval, steps_per_second, eta), flush=True)  # fmt: skip
-        if self.interrupt.requested:
-            save_checkpoint(self.checkpoint_path, self.state())
-            print(f"saved {self.checkpoint_path}; continue with --resume {self.checkpoint_path}")
-            self.close()
-            sys.exit(130)
-        if args.save_model and self.iteration % args.save_every == 0:
-            save_checkpoint(self.checkpoint_path, self.state())
-
-    def evaluate(self, episodes: int) -> list[float]:
-        return evaluate(self.agent, self.normalizer, self.eval_env, episodes, self.args.seed, self.device)
-
-    def finish(self) -> dict:
-        """The final deterministic evaluation, the last checkpoint, an optional video, summary.json."""
-        args = self.args
-        returns = self.evaluate(args.final_eval_episodes)
-        self.writer.add_scalar("eval/episodic_return", float(np.mean(returns)), self.global_step)
-        if args.save_model:
-            save_checkpoint(self.checkpoint_path, self.state())
-        if args.capture_video:
-            record_video(self.agent, self.normalizer, args, self.run_dir, self.device)
-        wall_seconds = time.time() - self.wall_start
-        summary = write_summary(self.run_dir, args, returns, self.global_step, self.train_seconds, wall_seconds)
-        print(
-            f"final deterministic evaluation: {summary['final_eval_mean']:.1f} +- {summary['final_eval_std']:.1f} "
-            f"over {len(returns)} episodes; {summary['steps_per_second']:.0f} steps/s; run folder {self.run_dir}"
-        )
-        self.close()
-        return summary
-
-    def close(self) -> None:
-        self.writer.close()
-        self.envs.close()
-        self.eval_env.close()
-        self.interrupt.restore()
+                action = agent.deterministic_action(obs_tensor)[0].cpu().numpy()
+            obs, reward, terminated, truncated, _ = env.step(action)
+            episode_return, done = episode_return + float(reward), terminated or truncated
+        returns.append(episode_return)
+    return returns
 
 
-def run_cli(args_class, train) -> None:
-    """Parse the command line into args_class and train (or only evaluate). Bad input ends with
-    one line and status 2, a non-finite loss with status 1, a second Ctrl-C with status 130."""
-    args = tyro.cli(args_class)
+def record_video(agent: Agent, normalizer: Normalizer, args, run_dir: str) -> None:
+    """One deterministic episode to <run>/videos; optional, since rendering needs moviepy and a
+    headless OpenGL backend (e.g. MUJOCO_GL=egl or osmesa) that a machine may not have."""
+    try:
+        env = gym.wrappers.RecordVideo(make_env(args.env_id, render_mode="rgb_array"), os.path.join(run_dir, "videos"))
+        evaluate(agent, normalizer, env, 1, args.seed)
+        env.close()
+        print(f"video written to {os.path.join(run_dir, 'videos')}")
+    except Exception as error:  # noqa: BLE001 - any rendering failure only skips the video
+        print(f"video skipped: {type(error).__name__}: {error} (needs moviepy and MUJOCO_GL=egl or osmesa)")
+
+
+# Settings a checkpoint must share with the run that continues it: they shape the networks,
+# the rollouts, or the meaning of the saved statistics.
+CHECKPOINT_KEYS = ("env_id", "num_envs", "num_steps", "gamma", "policy", "num_bins", "tau", "learn_tau", "tau_min",
+                   "tau_max", "unimodal_variant", "hidden_size", "value_hidden_size")  # fmt: skip
+
+
+def load_checkpoint(path: str, args=None) -> dict:
+    """Load a checkpoint of this script; with args, also check that it can continue as that run."""
+    try:  # our own pickled file (numpy arrays, RNG states): load only checkpoints you trust
+        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as error:  # noqa: BLE001 - any unreadable file gets the same one-line error
+        raise UsageError(f"cannot read checkpoint {path!r}: {type(error).__name__}") from None
+    if not isinstance(checkpoint, dict) or checkpoint.get("algorithm") != ALGORITHM:
+        raise UsageError(f"{path!r} is not a checkpoint of {ALGORITHM}_unimodal.py")
+    saved = checkpoint["args"]
+    different = [f"--{k.replace('_', '-')} {saved[k]} (given {getattr(args, k)})" for k in CHECKPOINT_KEYS
+                 if args is not None and saved[k] != getattr(args, k)]  # fmt: skip
+    if different:
+        raise UsageError(f"checkpoint {path!r} was saved with other settings: {', '.join(different)}")
+    if args is not None and args.total_timesteps // (args.num_envs * args.num_steps) <= checkpoint["iteration"]:
+        raise UsageError(f"--total-timesteps {args.total_timesteps} is not beyond the checkpoint's step {checkpoint['global_step']}")  # fmt: skip
+    return checkpoint
+
+
+def restore(checkpoint: dict, agent: Agent, normalizer: Normalizer) -> tuple[int, int]:
+    """The weights, normalizer and random generators of a checkpoint (the environments start
+    fresh episodes); returns the saved iteration and step."""
+    agent.load_state_dict(checkpoint["agent"])
+    normalizer.load_state_dict(checkpoint["normalizer"])
+    torch.set_rng_state(checkpoint["rng"]["torch"])
+    np.random.set_state(checkpoint["rng"]["numpy"])
+    return checkpoint["iteration"], checkpoint["global_step"]
+
+
+@dataclass
+class Run:
+    """What a run writes to and remembers between iterations for its logs; the first Ctrl-C or
+    SIGTERM sets stop_signal, and the run saves and stops at the end of that iteration."""
+
+    args: object
+    dir: str
+    writer: object
+    saves: bool  # a run that resumed, or was ever checkpointed, keeps checkpointing
+    start_step: int
+    start_time: float = field(default_factory=time.time)
+    eval_seconds: float = 0.0
+    last_eval: float | None = None
+    recent_returns: deque = field(default_factory=lambda: deque(maxlen=20))
+    stop_signal: int | None = None
+
+    def handle_signal(self, signum, frame):
+        if self.stop_signal is not None and signum == signal.SIGINT:
+            raise KeyboardInterrupt  # the second Ctrl-C: stop now, unsaved
+        self.stop_signal = signum
+        print(f"\n{signal.Signals(signum).name}: stopping after this iteration (Ctrl-C again: now)", flush=True)
+
+
+def start_run(args, agent, normalizer) -> tuple[Run, int, int, dict | None]:
+    """Seeds; with --resume the saved state; the run folder (a resumed run continues in its own
+    unless --run-name is given) with TensorBoard, purged of the events after the saved step."""
+    checkpoint = load_checkpoint(args.resume, args) if args.resume else None
+    start_iteration, global_step = restore(checkpoint, agent, normalizer) if checkpoint else (0, 0)
+    if args.resume and not args.run_name:
+        run_dir = os.path.dirname(os.path.abspath(args.resume))
+    else:
+        run_dir = os.path.join(args.output_dir, args.run_name or f"{args.env_id}__{ALGORITHM}__{args.policy}__{args.seed}__{int(time.time())}")  # fmt: skip
+    try:
+        os.makedirs(run_dir, exist_ok=True)
+    except OSError as error:
+        raise UsageError(f"cannot create the run folder {run_dir!r}: {error.strerror}") from None
+    from torch.utils.tensorboard import SummaryWriter  # imported here: importing the heads stays light
+
+    writer = SummaryWriter(run_dir, purge_step=global_step + 1 if checkpoint else None)
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))  # fmt: skip
+    run = Run(args, run_dir, writer, saves=args.save_model or checkpoint is not None, start_step=global_step)
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, run.handle_signal)
+    if checkpoint:
+        print(f"resumed from {args.resume} at iteration {start_iteration} (step {global_step})")
+    return run, start_iteration, global_step, checkpoint["algorithm_state"] if checkpoint else None
+
+
+def save_checkpoint(run: Run, agent, normalizer, algorithm_state: dict, iteration: int, global_step: int) -> str:
+    """Write to a temporary file and rename it over the old one: a crash or a full disk
+    mid-write never leaves a truncated checkpoint, and the previous one stays."""
+    path, state = os.path.join(run.dir, "checkpoint.pt"), {
+        "algorithm": ALGORITHM, "args": asdict(run.args), "agent": agent.state_dict(), "iteration": iteration,
+        "normalizer": normalizer.state_dict(), "algorithm_state": algorithm_state, "global_step": global_step,
+        "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state()}}  # fmt: skip
+    try:
+        torch.save(state, f"{path}.tmp")
+        os.replace(f"{path}.tmp", path)
+    except (OSError, RuntimeError) as error:  # torch reports a full disk as a RuntimeError
+        if os.path.exists(f"{path}.tmp"):
+            os.remove(f"{path}.tmp")
+        raise NonFiniteError(f"cannot write checkpoint {path}: {str(error).splitlines()[0]}") from None
+    return path
+
+
+def end_iteration(run: Run, agent, normalizer, eval_env, batch: Batch, episodes, scalars: dict, iteration: int,
+                  num_iterations: int, global_step: int, algorithm_state: dict) -> None:  # fmt: skip
+    """Log the algorithm's scalars, the head diagnostics and the episodes; evaluate every
+    --eval-every iterations; print the progress line; checkpoint, or stop after a signal."""
+    args, writer = run.args, run.writer
+    if args.eval_every > 0 and iteration % args.eval_every == 0 and iteration < num_iterations:
+        eval_start = time.time()
+        run.last_eval = float(np.mean(evaluate(agent, normalizer, eval_env, args.eval_episodes, args.seed)))
+        run.eval_seconds += time.time() - eval_start
+        writer.add_scalar("eval/episodic_return", run.last_eval, global_step)
+    elapsed = time.time() - run.start_time
+    steps_per_second = (global_step - run.start_step) / (elapsed - run.eval_seconds)
+    with torch.no_grad():
+        scalars |= {
+            f"head/{name}": value for name, value in agent.head.diagnostics(agent.actor_torso(batch.obs)).items()
+        }
+    scalars["losses/explained_variance"] = 1 - float((batch.returns - batch.values).var() / batch.returns.var())
+    for name, value in (scalars | {"charts/SPS": steps_per_second}).items():
+        writer.add_scalar(name, value, global_step)
+    for episode_return, episode_length in episodes:
+        writer.add_scalar("charts/episodic_return", episode_return, global_step)
+        writer.add_scalar("charts/episodic_length", episode_length, global_step)
+        run.recent_returns.append(episode_return)
+    # the ETA counts evaluations too: the wall time per iteration so far, times those left
+    eta = elapsed / (global_step - run.start_step) * (args.num_envs * args.num_steps) * (num_iterations - iteration)
+    recent = f"{np.mean(run.recent_returns):9.1f}" if run.recent_returns else "        -"
+    last_eval = f"{run.last_eval:9.1f}" if run.last_eval is not None else "        -"
+    print(f"iter {iteration:5d}/{num_iterations} | step {global_step:9d} | return {recent} | eval {last_eval} | "
+          f"{steps_per_second:6.0f} steps/s | ETA {duration(eta)}", flush=True)  # fmt: skip
+    if run.stop_signal is not None or (run.saves and iteration % args.save_every == 0):
+        path = save_checkpoint(run, agent, normalizer, algorithm_state, iteration, global_step)
+    if run.stop_signal is not None:  # the same command line, with --resume pointing at the new checkpoint
+        argv = sys.argv[:]
+        if "--resume" in argv:
+            del argv[argv.index("--resume") : argv.index("--resume") + 2]
+        print(f"saved {path}; continue with:\n  python {shlex.join([*argv, '--resume', path])}")
+        writer.close()
+        sys.exit(128 + run.stop_signal)
+
+
+def duration(seconds: float) -> str:
+    return f"{int(seconds // 86400)}d {time.strftime('%H:%M:%S', time.gmtime(seconds))}"
+
+
+def finish_run(run: Run, agent, normalizer, eval_env, envs, global_step: int, algorithm_state: dict) -> dict:
+    """The final deterministic evaluation, the last checkpoint, an optional video, summary.json."""
+    args = run.args
+    eval_start, returns = time.time(), evaluate(agent, normalizer, eval_env, args.final_eval_episodes, args.seed)
+    run.eval_seconds += time.time() - eval_start
+    run.writer.add_scalar("eval/episodic_return", float(np.mean(returns)), global_step)
+    if run.saves:
+        iteration = args.total_timesteps // (args.num_envs * args.num_steps)
+        save_checkpoint(run, agent, normalizer, algorithm_state, iteration, global_step)
+    if args.capture_video:
+        record_video(agent, normalizer, args, run.dir)
+    wall_seconds = time.time() - run.start_time
+    summary = {"args": asdict(args), "algorithm": ALGORITHM, "device": str(next(agent.parameters()).device),
+               "global_step": global_step, "final_eval_mean": float(np.mean(returns)),
+               "final_eval_std": float(np.std(returns)), "final_eval_returns": returns,
+               "steps_per_second": (global_step - run.start_step) / (wall_seconds - run.eval_seconds),
+               "wall_time_seconds": wall_seconds}  # fmt: skip
+    with open(os.path.join(run.dir, "summary.json"), "w") as file:
+        json.dump(summary, file, indent=2)
+    print(f"final deterministic evaluation: {summary['final_eval_mean']:.1f} +- {summary['final_eval_std']:.1f} over "
+          f"{len(returns)} episodes; {summary['steps_per_second']:.0f} steps/s; run folder {run.dir}")  # fmt: skip
+    for closable in (run.writer, envs, eval_env):
+        closable.close()
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    return summary
+
+
+def evaluate_checkpoint(args) -> None:
+    """--eval-checkpoint: rebuild the agent with the checkpoint's own settings and evaluate it."""
+    checkpoint = load_checkpoint(args.eval_checkpoint)
+    saved = Args(**checkpoint["args"])
+    env = make_env(saved.env_id)
+    agent = Agent(env.observation_space.shape[0], env.action_space.shape[0], saved)
+    normalizer = Normalizer(env.observation_space.shape[0], saved.num_envs, saved.gamma)
+    restore(checkpoint, agent, normalizer)
+    returns = evaluate(agent, normalizer, env, args.final_eval_episodes, saved.seed)
+    print(f"{saved.env_id} {saved.policy} after {checkpoint['global_step']} steps: "
+          f"eval return {np.mean(returns):.1f} +- {np.std(returns):.1f} over {len(returns)} episodes")  # fmt: skip
+
+
+def main(train) -> None:
+    """Parse the command line and train (or only evaluate). Bad input ends with one line and
+    status 2, a non-finite loss with status 1, a second Ctrl-C with status 130."""
+    args = tyro.cli(Args)
     try:
         if args.eval_checkpoint:
             evaluate_checkpoint(args)
@@ -1021,324 +1127,15 @@ def run_cli(args_class, train) -> None:
         print(f"error: {error}", file=sys.stderr)
         sys.exit(2)
     except NonFiniteError as error:
-        print(f"error: {error}; stopped, any earlier checkpoint is kept unchanged", file=sys.stderr)
+        print(f"error: {error}; stopped, any earlier checkpoint is kept", file=sys.stderr)
         sys.exit(1)
-    except KeyboardInterrupt:  # the second Ctrl-C: stop now, without saving
+    except KeyboardInterrupt:
         print("stopped without saving", file=sys.stderr)
         sys.exit(130)
 
 
-# ============================== end of run bookkeeping ================================
-
-
-# ======================================================================================
-# K-FAC (Martens & Grosse 2015) as ACKTR uses it (Wu et al. 2017). For a Linear layer
-# s = W a (a with a ones column, so the bias is the last column of W) the Fisher block
-# of vec(W) is approximated by A kron G, A = E[a a^T], G = E[g g^T], g = d log p / d s.
-# ======================================================================================
-
-
-def eigen(matrix: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Eigenvalues (clamped at 0: A and G are positive semi-definite, rounding is not) and
-    eigenvectors of a symmetric factor, computed in float64 for stability."""
-    values, vectors = torch.linalg.eigh(matrix.double())
-    return values.clamp(min=0.0).to(matrix.dtype), vectors.to(matrix.dtype)
-
-
-def kronecker_precondition(
-    grad: torch.Tensor, eigen_a: tuple[torch.Tensor, torch.Tensor], eigen_g: tuple[torch.Tensor, torch.Tensor], damping
-) -> torch.Tensor:
-    """V = Q_G [(Q_G^T dW Q_A) / (d_G d_A^T + damping)] Q_A^T for dW of shape (out, in + 1).
-    With column-major vec, vec(G X A) = (A kron G) vec(X) and A kron G = (Q_A kron Q_G)
-    diag(d_A kron d_G) (Q_A kron Q_G)^T, so vec(V) = (A kron G + damping I)^-1 vec(dW)
-    exactly: the damping is added to each eigenvalue product (not factored Tikhonov)."""
-    (d_a, q_a), (d_g, q_g) = eigen_a, eigen_g
-    rotated = q_g.T @ grad @ q_a
-    return q_g @ (rotated / (d_g[:, None] * d_a[None, :] + damping)) @ q_a.T
-
-
-def trust_region_scale(gradient_dot: float, lr: float, kl_clip: float) -> float:
-    """nu = min(1, sqrt(kl_clip / (lr^2 sum <V, dW>))). The step lr nu V then satisfies
-    lr^2 nu^2 dW^T F^-1 dW <= kl_clip, so its quadratic KL estimate
-    0.5 (lr nu V)^T F (lr nu V) = 0.5 lr^2 nu^2 sum <V, dW> is at most kl_clip / 2."""
-    if not gradient_dot > 0:  # a zero gradient: nothing to scale
-        return 1.0
-    return min(1.0, math.sqrt(kl_clip / (lr**2 * gradient_dot)))
-
-
-def quadratic_kl(gradient_dot: float, lr: float, nu: float) -> float:
-    """0.5 (lr nu V)^T F (lr nu V) with F V = dW: the KL the Fisher predicts for the step."""
-    return 0.5 * lr**2 * nu**2 * gradient_dot
-
-
-class KFAC:
-    """K-FAC natural-gradient optimizer with a KL trust region, for the parameters of the
-    given modules. Linear layers get the Kronecker-factored preconditioner; any other
-    parameter (the gaussian head's log-std, a learned temperature's rho) gets the plain
-    gradient (an identity Fisher block) but enters the same sum <V, dW>, so one nu bounds
-    the whole step. Usage per update:
-
-        with kfac.fisher_pass():       # hooks exist only inside this block
-            fisher_loss.backward()     # loss = mean over the batch of per-sample terms
-        zero grads; loss.backward(); kfac.step()
-
-    The momentum update is buffer = m buffer + nu V, parameter -= lr (1 - m) buffer: a
-    steady run of equal gradients moves by lr nu V, the step the trust region bounds."""
-
-    def __init__(self, modules, lr, kl_clip, damping, stat_decay=0.99, momentum=0.9, eigen_every=2):
-        self.lr, self.kl_clip, self.damping = lr, kl_clip, damping
-        self.stat_decay, self.momentum, self.eigen_every = stat_decay, momentum, eigen_every
-        self.layers = [layer for module in modules for layer in module.modules() if isinstance(layer, nn.Linear)]
-        if any(layer.bias is None for layer in self.layers):
-            raise ValueError("K-FAC here expects every Linear layer to have a bias")
-        in_layers = {id(p) for layer in self.layers for p in (layer.weight, layer.bias)}
-        others = [p for module in modules for p in module.parameters() if id(p) not in in_layers]
-        self.other_params = list({id(p): p for p in others}.values())
-        self.params = [p for layer in self.layers for p in (layer.weight, layer.bias)] + self.other_params
-        self.factor_a: list[torch.Tensor | None] = [None] * len(self.layers)
-        self.factor_g: list[torch.Tensor | None] = [None] * len(self.layers)
-        self.eigen_a: list[tuple | None] = [None] * len(self.layers)
-        self.eigen_g: list[tuple | None] = [None] * len(self.layers)
-        self.momentum_buffers = [torch.zeros_like(p) for p in self.params]
-        self.fisher_passes = 0
-        self._inputs: list[list[torch.Tensor]] = [[] for _ in self.layers]
-        self._output_grads: list[list[torch.Tensor]] = [[] for _ in self.layers]
-
-    def _record_input(self, index, layer, inputs):
-        x = inputs[0].detach()
-        self._inputs[index].append(torch.cat([x, torch.ones_like(x[:, :1])], dim=1))
-
-    def _record_output_grad(self, index, layer, grad_input, grad_output):
-        # the loss is a batch mean: times the batch size gives each sample's own gradient
-        g = grad_output[0].detach()
-        self._output_grads[index].append(g * g.shape[0])
-
-    @contextlib.contextmanager
-    def fisher_pass(self):
-        """Record layer inputs and pre-activation gradients of the forward and backward run
-        inside this block, then fold them into the running factors. The hooks are
-        registered on entry and removed on exit: rollouts and ordinary backward passes
-        leave the factors alone."""
-        handles = []
-        for index, layer in enumerate(self.layers):
-            handles.append(layer.register_forward_pre_hook(partial(self._record_input, index)))
-            handles.append(layer.register_full_backward_hook(partial(self._record_output_grad, index)))
-        try:
-            with warnings.catch_warnings():  # the first layer's input needs no gradient: expected
-                warnings.filterwarnings("ignore", message="Full backward hook is firing")
-                yield self
-        finally:
-            for handle in handles:
-                handle.remove()
-        self._update_factors()
-
-    def _update_factors(self) -> None:
-        decay = self.stat_decay
-        for index in range(len(self.layers)):
-            if not self._inputs[index] or not self._output_grads[index]:
-                continue  # this layer took no part in the Fisher loss
-            a, g = torch.cat(self._inputs[index]), torch.cat(self._output_grads[index])
-            new_a, new_g = a.T @ a / a.shape[0], g.T @ g / g.shape[0]
-            if self.factor_a[index] is None:  # the first pass sets the factors, no bias toward 0
-                self.factor_a[index], self.factor_g[index] = new_a, new_g
-            else:
-                self.factor_a[index] = decay * self.factor_a[index] + (1 - decay) * new_a
-                self.factor_g[index] = decay * self.factor_g[index] + (1 - decay) * new_g
-        self._inputs = [[] for _ in self.layers]
-        self._output_grads = [[] for _ in self.layers]
-        if self.fisher_passes % self.eigen_every == 0:
-            self.update_eigenbases()
-        self.fisher_passes += 1
-
-    def update_eigenbases(self) -> None:
-        for index in range(len(self.layers)):
-            if self.factor_a[index] is not None:
-                self.eigen_a[index], self.eigen_g[index] = eigen(self.factor_a[index]), eigen(self.factor_g[index])
-
-    def natural_gradient(self) -> list[torch.Tensor]:
-        """V for every parameter, from the .grad fields (in the order of self.params)."""
-        directions = []
-        for index, layer in enumerate(self.layers):
-            if self.eigen_a[index] is None:
-                raise RuntimeError("K-FAC step before a Fisher pass reached this layer")
-            grad = torch.cat([_grad(layer.weight), _grad(layer.bias)[:, None]], dim=1)
-            direction = kronecker_precondition(grad, self.eigen_a[index], self.eigen_g[index], self.damping)
-            directions += [direction[:, :-1], direction[:, -1]]
-        return directions + [_grad(p) for p in self.other_params]
-
-    def step(self, iteration: int = 0) -> dict[str, float]:
-        directions = self.natural_gradient()
-        gradient_dot = sum((v * _grad(p)).sum() for v, p in zip(directions, self.params, strict=True))
-        check_finite(iteration, natural_gradient=gradient_dot)
-        gradient_dot = gradient_dot.item()
-        nu = trust_region_scale(gradient_dot, self.lr, self.kl_clip)
-        with torch.no_grad():
-            for p, v, buffer in zip(self.params, directions, self.momentum_buffers, strict=True):
-                buffer.mul_(self.momentum).add_(v, alpha=nu)
-                p.sub_(buffer, alpha=self.lr * (1.0 - self.momentum))
-        return {"nu": nu, "gradient_dot": gradient_dot, "quadratic_kl": quadratic_kl(gradient_dot, self.lr, nu)}
-
-    def state_dict(self) -> dict:
-        """Everything an exact resume needs: factors, eigenbases, momentum, counters, step size."""
-        return {
-            "lr": self.lr,
-            "factor_a": self.factor_a,
-            "factor_g": self.factor_g,
-            "eigen_a": self.eigen_a,
-            "eigen_g": self.eigen_g,
-            "momentum_buffers": self.momentum_buffers,
-            "fisher_passes": self.fisher_passes,
-        }
-
-    def load_state_dict(self, state: dict) -> None:
-        def to_device(tensor):
-            return None if tensor is None else tensor.to(self.params[0].device)
-
-        self.lr, self.fisher_passes = state["lr"], state["fisher_passes"]
-        self.factor_a = [to_device(t) for t in state["factor_a"]]
-        self.factor_g = [to_device(t) for t in state["factor_g"]]
-        self.eigen_a = [None if e is None else tuple(map(to_device, e)) for e in state["eigen_a"]]
-        self.eigen_g = [None if e is None else tuple(map(to_device, e)) for e in state["eigen_g"]]
-        self.momentum_buffers = [to_device(t) for t in state["momentum_buffers"]]
-
-
-def _grad(parameter: torch.Tensor) -> torch.Tensor:
-    return parameter.grad if parameter.grad is not None else torch.zeros_like(parameter)
-
-
-@contextlib.contextmanager
-def fisher_pass(*optimizers: KFAC):
-    """One Fisher pass recorded by several K-FAC optimizers (actor and critic) at once."""
-    with contextlib.ExitStack() as stack:
-        for optimizer in optimizers:
-            stack.enter_context(optimizer.fisher_pass())
-        yield
-
-
-def fisher_loss(agent: Agent, obs: torch.Tensor) -> torch.Tensor:
-    """The loss whose per-sample gradients give the Fisher factors (Wu et al. 2017, sec. 3.1):
-    -log pi(a~ | s) of actions a~ sampled from the current policy (detached samples), plus
-    the Gauss-Newton term of the critic, 0.5 (v - (v + e))^2 with e ~ N(0, 1) detached: the
-    Fisher of a unit-variance Gaussian over the value, so that G = E[J J^T] for the critic.
-    Actor and critic are separate networks, so each term reaches only its own layers."""
-    dist = agent.distribution(obs)
-    sampled = dist.sample()
-    value = agent.value(obs)
-    noisy_target = (value + torch.randn_like(value)).detach()
-    return -dist.log_prob(sampled).mean() + 0.5 * ((value - noisy_target) ** 2).mean()
-
-
-def actor_modules(agent: Agent) -> list[nn.Module]:
-    return [agent.actor_torso, agent.head]
-
-
-def check_acktr_args(args: Args) -> None:
-    for name in ("learning_rate", "kl_clip", "value_learning_rate", "value_kl_clip", "damping"):
-        if not getattr(args, name) > 0:
-            raise UsageError(f"--{name.replace('_', '-')} must be positive (got {getattr(args, name)})")
-    for name in ("stat_decay", "momentum"):
-        if not 0 <= getattr(args, name) < 1:
-            raise UsageError(f"--{name.replace('_', '-')} must lie in [0, 1) (got {getattr(args, name)})")
-    if args.eigen_every < 1:
-        raise UsageError(f"--eigen-every must be at least 1 (got {args.eigen_every})")
-    if args.value_iterations < 0:
-        raise UsageError(f"--value-iterations must not be negative (got {args.value_iterations})")
-
-
-def adapt_step_size(lr: float, measured_kl: float, kl_target: float) -> float:
-    """The step-size rule of continuous-control ACKTR: shrink after a step that overshot the
-    target KL by 2x, grow after one that stayed below half of it."""
-    if measured_kl > 2.0 * kl_target:
-        lr /= 1.5
-    elif measured_kl < 0.5 * kl_target:
-        lr *= 1.5
-    return min(max(lr, 1e-4), 10.0)
-
-
-def train(args: Args) -> dict:
-    check_acktr_args(args)
-    run = TrainingRun(args)
-    agent = run.agent
-    kfac_settings = dict(
-        damping=args.damping, stat_decay=args.stat_decay, momentum=args.momentum, eigen_every=args.eigen_every
-    )
-    actor_optimizer = KFAC(actor_modules(agent), args.learning_rate, args.kl_clip, **kfac_settings)
-    critic_optimizer = KFAC([agent.critic], args.value_learning_rate, args.value_kl_clip, **kfac_settings)
-
-    def save_state() -> dict:
-        return {"actor": actor_optimizer.state_dict(), "critic": critic_optimizer.state_dict()}
-
-    def load_state(state: dict) -> None:
-        actor_optimizer.load_state_dict(state["actor"])
-        critic_optimizer.load_state_dict(state["critic"])
-
-    run.checkpoint_with(save_state, load_state)
-
-    for iteration in run.iterations():
-        run.collect_rollout()
-        batch = run.advantages(args.gae_lambda)
-        advantages = batch.advantages
-        if args.norm_adv:
-            advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-
-        # 1. Fisher pass: refresh the Kronecker factors of actor and critic (hooks only here).
-        agent.zero_grad()
-        with fisher_pass(actor_optimizer, critic_optimizer):
-            sampled_fisher_loss = fisher_loss(agent, batch.obs)
-            check_finite(iteration, fisher_loss=sampled_fisher_loss)
-            sampled_fisher_loss.backward()
-
-        # 2. Policy: one natural-gradient step on the policy-gradient loss -A log pi (the
-        # gradient of the surrogate E[ratio A] at ratio 1), inside the KL trust region.
-        with torch.no_grad():
-            old_dist = agent.distribution(batch.obs)
-        agent.zero_grad()
-        dist = agent.distribution(batch.obs)
-        entropy_loss = dist.entropy().mean()
-        policy_loss = -(advantages * dist.log_prob(batch.samples)).mean()
-        check_finite(iteration, policy_loss=policy_loss, entropy=entropy_loss)
-        (policy_loss - args.ent_coef * entropy_loss).backward()
-        actor_step = actor_optimizer.step(iteration)
-        with torch.no_grad():
-            new_dist = agent.distribution(batch.obs)
-            measured_kl = kl_divergence(old_dist, new_dist).mean()
-            log_ratio = new_dist.log_prob(batch.samples) - batch.logprobs
-            approx_kl = ((log_ratio.exp() - 1) - log_ratio).mean()  # k3, as in ppo_unimodal.py
-        check_finite(iteration, measured_kl=measured_kl)
-        policy_lr = actor_optimizer.lr
-        if args.adaptive_lr:
-            actor_optimizer.lr = adapt_step_size(actor_optimizer.lr, measured_kl.item(), args.kl_clip)
-
-        # 3. Critic: Gauss-Newton steps on the squared error, each in its own trust region.
-        critic_step = {"nu": float("nan"), "quadratic_kl": float("nan")}
-        value_loss = 0.5 * ((agent.value(batch.obs) - batch.returns) ** 2).mean()
-        for _ in range(args.value_iterations):
-            agent.zero_grad()
-            value_loss = 0.5 * ((agent.value(batch.obs) - batch.returns) ** 2).mean()
-            check_finite(iteration, value_loss=value_loss)
-            value_loss.backward()
-            critic_step = critic_optimizer.step(iteration)
-
-        run.end_iteration(
-            {
-                "charts/learning_rate": policy_lr,
-                "losses/value_loss": value_loss.item(),
-                "losses/policy_loss": policy_loss.item(),
-                "losses/entropy": entropy_loss.item(),
-                "losses/approx_kl": approx_kl.item(),
-                "acktr/kl": measured_kl.item(),
-                "acktr/nu": actor_step["nu"],
-                "acktr/quadratic_kl": actor_step["quadratic_kl"],
-                "acktr/value_nu": critic_step["nu"],
-                "acktr/value_quadratic_kl": critic_step["quadratic_kl"],
-            }
-        )
-    return run.finish()
-
-
-def main() -> None:
-    run_cli(Args, train)
+# ============================== end of run helpers ====================================
 
 
 if __name__ == "__main__":
-    main()
+    main(train)

@@ -531,6 +531,7 @@ def train(args: Args) -> dict:
     return finish_run(run, agent, normalizer, eval_env, envs, global_step, {"optimizer": optimizer.state_dict()})
 
 
+# ======================================================================================
 # Rollouts, environments, normalization, evaluation, checkpoints. This block (down to
 # the "end of run helpers" line) is copied verbatim into every training script and kept
 # identical by tests/test_copies.py: the three algorithms share it to the letter.
@@ -868,7 +869,7 @@ def end_iteration(run: Run, agent, normalizer, eval_env, batch: Batch, episodes,
     recent = f"{np.mean(run.recent_returns):9.1f}" if run.recent_returns else "        -"
     last_eval = f"{run.last_eval:9.1f}" if run.last_eval is not None else "        -"
     print(f"iter {iteration:5d}/{num_iterations} | step {global_step:9d} | return {recent} | eval {last_eval} | "
-          f"{steps_per_second:6.0f} steps/s | ETA {int(eta // 86400)}d {time.strftime('%H:%M:%S', time.gmtime(eta))}", flush=True)  # fmt: skip
+          f"{steps_per_second:6.0f} steps/s | ETA {duration(eta)}", flush=True)  # fmt: skip
     if run.stop_signal is not None or (run.saves and iteration % args.save_every == 0):
         path = save_checkpoint(run, agent, normalizer, algorithm_state, iteration, global_step)
     if run.stop_signal is not None:  # the same command line, with --resume pointing at the new checkpoint
@@ -878,6 +879,10 @@ def end_iteration(run: Run, agent, normalizer, eval_env, batch: Batch, episodes,
         print(f"saved {path}; continue with:\n  python {shlex.join([*argv, '--resume', path])}")
         writer.close()
         sys.exit(128 + run.stop_signal)
+
+
+def duration(seconds: float) -> str:
+    return f"{int(seconds // 86400)}d {time.strftime('%H:%M:%S', time.gmtime(seconds))}"
 
 
 def finish_run(run: Run, agent, normalizer, eval_env, envs, global_step: int, algorithm_state: dict) -> dict:

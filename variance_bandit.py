@@ -14,33 +14,28 @@ baseline, where the signal-to-noise ratio |E g|^2 / tr Var g says more than the 
 (b) the same after the policy has been trained on that bandit and has sharpened, and
 (c) the gaussian head over a range of sigma, whose variance grows as sigma shrinks.
 
-The networks are the training scripts' own: the policy-heads block below is a verbatim
-copy (tests/test_copies.py keeps it identical), the torso is Agent.actor_torso with its
-standard initialization. The critic is built (the Agent does) but unused.
-
-Outputs in --output-dir: Markdown tables on the console, results.csv and results.json
-(every figure, and the per-initialization values), TensorBoard scalars with K on the
-x-axis (one run per head, so the heads overlay), and variance_bandit.png when matplotlib
-is installed.
+The networks are the training scripts' own: the policy-heads block below is a verbatim copy
+(tests/test_copies.py keeps it identical), and each actor is built as theirs is, so that a
+seed gives the same initialization. Outputs in --output-dir: the tables (on the console, and
+as Markdown in tables.md), results.csv and results.json (every figure, with the values per
+initialization), monte_carlo_checks.csv, and variance_bandit.png when matplotlib is installed.
 
 Usage:
     python variance_bandit.py                # the default study (a few minutes on 2 CPU cores)
     python variance_bandit.py --quick        # a smoke run, seconds
     python variance_bandit.py --heads ordinal unimodal-poisson --num-bins 11 51 --num-inits 400
-    tensorboard --logdir runs/variance_bandit/tensorboard
 """
-
-from __future__ import annotations
 
 import csv
 import dataclasses
 import json
 import math
 import os
-import shutil
 import sys
 import time
-from dataclasses import asdict, dataclass
+from collections import OrderedDict
+from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import Literal
 
 import numpy as np
@@ -50,8 +45,7 @@ import torch.nn.functional as F
 import tyro
 from torch.distributions import Beta, Categorical, Distribution, Independent, Normal
 
-# The discrete heads this script compares; unimodal-<variant> is --policy unimodal with
-# --unimodal-variant <variant> in the training scripts.
+# unimodal-<variant> is --policy unimodal --unimodal-variant <variant> in the training scripts
 HEAD_LABELS = ("gibbs", "ordinal", "unimodal-poisson", "unimodal-paper", "unimodal-released")
 HeadLabel = Literal["gibbs", "ordinal", "unimodal-poisson", "unimodal-paper", "unimodal-released"]
 
@@ -64,8 +58,7 @@ class Args:
     num_bins: tuple[int, ...] = (3, 5, 7, 9, 11, 15, 21, 31, 41, 51)
     """values of K, the number of bins of the one action dimension"""
     num_inits: int = 100
-    """random network initializations per head and K, seeds --seed ... --seed + num-inits - 1
-    (a seed gives the same torso to every head and K: the comparisons are paired)"""
+    """initializations per head and K, seeds --seed, --seed + 1, ... (paired: a seed's torso is the same for all)"""
     seed: int = 1
     """first initialization seed; also seeds the fixed state and the Monte-Carlo samples"""
     obs_dim: int = 11
@@ -81,20 +74,16 @@ class Args:
     reward_peak: float = 0.4
     """peak of the non-constant reward r(a) = 1 - (a - peak)^2, off-centre; 0.4 is a bin for
     K = 11, 21, 31, 41, 51 and never midway between two bins of the default K (no tied optimum)"""
-
     # --- beyond the paper: training on the bandit ---
     train_steps: tuple[int, ...] = (30, 100)
-    """measure again after this many steps of exact expected-gradient ascent on the
-    non-constant reward (Adam on E[r] computed by enumeration: no sampling noise)"""
+    """measure again after this many steps of exact expected-gradient Adam on the non-constant reward"""
     learning_rate: float = 1e-3
     """Adam learning rate of that training (with exact gradients, 100 steps sharpen gibbs and ordinal)"""
-
     # --- Monte-Carlo check of the exact variance ---
     mc_inits: int = 2
     """initializations (the first ones) that also get a Monte-Carlo estimate, per head and K"""
     mc_samples: int = 20_000
     """sampled actions per Monte-Carlo estimate of a discrete head"""
-
     # --- beyond the paper: the gaussian reference ---
     sigmas: tuple[float, ...] = (1.0, 0.5, 0.2, 0.1, 0.05, 0.02, 0.01)
     """standard deviations of the gaussian head (its log-std parameter is set to log sigma)"""
@@ -104,28 +93,19 @@ class Args:
     """sampled actions per Monte-Carlo check of the gaussian"""
     gaussian_mc_batch_size: int = 100
     """the gaussian's check differentiates minibatch means of this many samples (one backward pass each)"""
-
     # --- run ---
     quick: bool = False
-    """smoke run, seconds: 8 initializations, K in (3, 11, 51), 30 training steps, 3 sigmas,
-    smaller Monte-Carlo checks (overrides those options)"""
+    """smoke run, seconds: 8 initializations, K in (3, 11, 51), 30 training steps, 3 sigmas, smaller checks"""
     output_dir: str = "runs/variance_bandit"
-    """folder for results.csv, results.json, variance_bandit.png and tensorboard/ (replaced)"""
+    """folder for the tables, results and plot (an earlier run's files there are overwritten)"""
     torch_threads: int = 1
     """torch CPU threads; one is fastest for these small networks"""
     plot: bool = True
     """write variance_bandit.png (needs matplotlib, which is optional)"""
 
 
-QUICK_SETTINGS = {
-    "num_inits": 8,
-    "num_bins": (3, 11, 51),
-    "train_steps": (30,),
-    "mc_inits": 1,
-    "mc_samples": 4000,
-    "sigmas": (1.0, 0.1, 0.01),
-    "gaussian_mc_samples": 4000,
-}
+QUICK_SETTINGS = dict(num_inits=8, num_bins=(3, 11, 51), train_steps=(30,), sigmas=(1.0, 0.1, 0.01))
+QUICK_SETTINGS |= dict(mc_inits=1, mc_samples=4000, gaussian_mc_samples=4000)  # the smaller Monte-Carlo checks
 
 
 # ======================================================================================
@@ -135,13 +115,17 @@ QUICK_SETTINGS = {
 # (Gaussian/Beta variates or bin indices) and maps samples to actions in [-1, 1]^D.
 # ======================================================================================
 
-HEADS = ("gaussian", "gaussian-tanh", "beta", "gibbs", "ordinal", "unimodal")
-UNIMODAL_VARIANTS = ("poisson", "paper", "released")
 DEFAULT_TAU = {"unimodal": 2.5, "gibbs": 1.5}  # the paper's settings
 
 
 class UsageError(Exception):
     """Bad input from the user: printed as one line, the script exits with status 2."""
+
+
+def check_positive(args, *names: str) -> None:
+    for name in names:
+        if not getattr(args, name) > 0:  # "not > 0" also rejects NaN
+            raise UsageError(f"--{name.replace('_', '-')} must be positive (got {getattr(args, name)})")
 
 
 def resolved_tau(args) -> float | None:
@@ -159,27 +143,23 @@ def resolved_tau(args) -> float | None:
 
 def check_policy_args(args) -> None:
     """Reject head settings that have no meaning, with a message that says why."""
-    if args.policy not in HEADS:
-        raise UsageError(f"unknown --policy {args.policy!r}; choose one of {', '.join(HEADS)}")
     if args.policy in ("gibbs", "ordinal", "unimodal") and args.num_bins < 2:
         raise UsageError(f"--num-bins must be at least 2 (got {args.num_bins})")
-    if args.tau is not None and args.policy not in DEFAULT_TAU:
-        raise UsageError(f"--tau applies to the gibbs and unimodal heads, not to {args.policy}")
-    if args.learn_tau and args.policy not in DEFAULT_TAU:
-        raise UsageError(f"--learn-tau applies to the gibbs and unimodal heads, not to {args.policy}")
+    for name in ("tau", "learn_tau"):
+        if getattr(args, name) not in (None, False) and args.policy not in DEFAULT_TAU:
+            raise UsageError(
+                f"--{name.replace('_', '-')} applies to the gibbs and unimodal heads, not to {args.policy}"
+            )
     tau = resolved_tau(args)
     if tau is not None and not tau > 0:
         raise UsageError(f"--tau must be positive (got {tau})")
     if args.learn_tau:
-        if not args.tau_min > 0:
-            raise UsageError(f"--tau-min must be positive (got {args.tau_min})")
-        if args.tau_min >= args.tau_max:
+        check_positive(args, "tau_min")
+        if not args.tau_min < args.tau_max:
             raise UsageError(f"--tau-min ({args.tau_min}) must be below --tau-max ({args.tau_max})")
         if not args.tau_min < tau < args.tau_max:
-            raise UsageError(
-                f"a learned temperature starts at --tau = {tau}, which must lie strictly between "
-                f"--tau-min {args.tau_min} and --tau-max {args.tau_max}"
-            )
+            raise UsageError(f"a learned temperature starts at --tau = {tau}, which must lie strictly between "
+                             f"--tau-min {args.tau_min} and --tau-max {args.tau_max}")  # fmt: skip
 
 
 def layer_init(layer: nn.Linear, std: float = math.sqrt(2), bias: float = 0.0) -> nn.Linear:
@@ -294,9 +274,6 @@ class DiscreteHead(nn.Module):
         self.action_dim, self.num_bins = action_dim, num_bins
         self.register_buffer("bin_values", torch.linspace(-1.0, 1.0, num_bins))
 
-    def logits(self, features: torch.Tensor) -> torch.Tensor:
-        raise NotImplementedError
-
     def forward(self, features: torch.Tensor) -> Distribution:
         bins = Categorical(logits=self.logits(features), validate_args=False)
         return Independent(bins, 1, validate_args=False)
@@ -362,8 +339,6 @@ class UnimodalHead(DiscreteHead):
 
     def __init__(self, hidden: int, action_dim: int, num_bins: int, temperature: Temperature, variant: str):
         super().__init__(action_dim, num_bins)
-        if variant not in UNIMODAL_VARIANTS:
-            raise UsageError(f"unknown --unimodal-variant {variant!r}; choose one of {', '.join(UNIMODAL_VARIANTS)}")
         self.variant, self.temperature = variant, temperature
         first_count = 1 if variant == "released" else 0
         counts = torch.arange(first_count, first_count + num_bins, dtype=torch.float32)
@@ -413,26 +388,18 @@ class Agent(nn.Module):
 
     def __init__(self, obs_dim: int, action_dim: int, args):
         super().__init__()
-        check_policy_args(args)
         hidden, value_hidden = args.hidden_size, args.value_hidden_size
         self.actor_torso = nn.Sequential(
             layer_init(nn.Linear(obs_dim, hidden)), nn.Tanh(), layer_init(nn.Linear(hidden, hidden)), nn.Tanh()
         )
         self.head = make_head(args, hidden, action_dim)
         self.critic = nn.Sequential(
-            layer_init(nn.Linear(obs_dim, value_hidden)),
-            nn.Tanh(),
-            layer_init(nn.Linear(value_hidden, value_hidden)),
-            nn.Tanh(),
-            layer_init(nn.Linear(value_hidden, 1), std=1.0),
-        )
+            layer_init(nn.Linear(obs_dim, value_hidden)), nn.Tanh(), layer_init(nn.Linear(value_hidden, value_hidden)),
+            nn.Tanh(), layer_init(nn.Linear(value_hidden, 1), std=1.0),
+        )  # fmt: skip
 
     def distribution(self, obs: torch.Tensor) -> Distribution:
         return self.head(self.actor_torso(obs))
-
-    def to_unit_action(self, sample: torch.Tensor) -> torch.Tensor:
-        """A sample of the distribution as an action in [-1, 1]^D."""
-        return self.head.to_unit_action(sample)
 
     def deterministic_action(self, obs: torch.Tensor) -> torch.Tensor:
         """The evaluation action in [-1, 1]^D: mean (gaussian, beta) or modal bin (discrete)."""
@@ -441,161 +408,80 @@ class Agent(nn.Module):
     def value(self, obs: torch.Tensor) -> torch.Tensor:
         return self.critic(obs).squeeze(-1)
 
-    def diagnostics(self, obs: torch.Tensor) -> dict[str, float]:
-        return self.head.diagnostics(self.actor_torso(obs))
-
 
 # ============================== end of policy heads ===================================
 
 
 # ======================================================================================
-# The bandit. One fixed state, one action dimension; a head's actions are its K bins (or,
-# for the gaussian, quadrature nodes), enumerated with their probabilities (weights).
+# The bandit: one fixed state, one action dimension. A discrete head's actions are its K
+# bins, enumerated with their probabilities; the gaussian's are quadrature nodes.
 # ======================================================================================
 
-PARAMETER_GROUPS = ("output", "torso")  # the head's Linear (and log-std) vs Agent.actor_torso
+PARAMETER_GROUPS = ("output", "torso")  # the head's Linear (and log-std), and the torso
 
 
-@dataclass
-class HeadSettings:
-    """The fields of the training scripts' Args that the heads block reads (Agent, make_head)."""
-
-    policy: str
-    num_bins: int
-    tau: float | None = None
-    learn_tau: bool = False  # the paper's fixed temperature
-    tau_min: float = 1.5
-    tau_max: float = 3.0
-    unimodal_variant: str = "poisson"
-    hidden_size: int = 128
-    value_hidden_size: int = 1  # the critic is built after the actor (so it leaves the actor's
-    # initialization unchanged) and never used here: keep it tiny
-
-
-def head_settings(label: str, num_bins: int, args: Args) -> HeadSettings:
+def make_actors(label: str, num_bins: int | None, args: Args, log_std: float | None = None) -> tuple[list, dict]:
+    """One actor per seed, built as the training scripts build theirs (torch.manual_seed, then
+    Agent.actor_torso's torso, then make_head: the same initialization), in float64 so that
+    the exact moments are exact to ~1e-16; actor(state) is the head's Distribution. Also their
+    parameters stacked along a leading initialization axis, for torch.func.vmap."""
     policy, _, variant = label.partition("-")
     tau = {"unimodal": args.unimodal_tau, "gibbs": args.gibbs_tau}.get(policy)
-    return HeadSettings(policy, num_bins, tau=tau, unimodal_variant=variant or "poisson", hidden_size=args.hidden_size)
-
-
-class BanditPolicy(nn.Module):
-    """An Agent's policy at the bandit's one fixed state, as a module whose forward gives
-    log-probabilities, so that torch.func can differentiate it with the parameters as inputs."""
-
-    def __init__(self, agent: Agent, state: torch.Tensor):
-        super().__init__()
-        self.agent = agent
-        self.register_buffer("state", state.view(1, -1))
-
-    def distribution(self) -> Distribution:
-        return self.agent.distribution(self.state)
-
-    def forward(self, samples: torch.Tensor | None = None) -> torch.Tensor:
-        """log pi of samples of the head's distribution, shape (n, 1, 1), as (n,); with None,
-        log p_j of every bin j of a discrete head, in order: the Categorical's normalized
-        logits, the same numbers as log_prob of each bin index without its (K, K) broadcast."""
-        distribution = self.distribution()
-        if samples is None:
-            return distribution.base_dist.logits.flatten()
-        return distribution.log_prob(samples).squeeze(-1)
-
-
-def parameter_group(name: str) -> str | None:
-    if name.startswith("agent.head."):
-        return "output"
-    if name.startswith("agent.actor_torso."):
-        return "torso"
-    return None  # the critic
-
-
-def fixed_state(args: Args) -> torch.Tensor:
-    generator = torch.Generator().manual_seed(args.seed)
-    return torch.randn(args.obs_dim, generator=generator, dtype=torch.float64)
-
-
-def make_policies(settings: HeadSettings, seeds: range, state: torch.Tensor) -> list[BanditPolicy]:
-    """One policy per seed, initialized exactly as the training scripts do (torch.manual_seed,
-    then Agent), then cast to float64 so that the exact moments are exact to ~1e-16."""
-    policies = []
-    for seed in seeds:
+    fields = SimpleNamespace(policy=policy, num_bins=num_bins, tau=tau, learn_tau=False, tau_min=1.5, tau_max=3.0,
+                             unimodal_variant=variant or "poisson")  # fmt: skip
+    check_policy_args(fields)
+    hidden, actors = args.hidden_size, []
+    for seed in range(args.seed, args.seed + args.num_inits):
         torch.manual_seed(seed)
-        policies.append(BanditPolicy(Agent(state.numel(), 1, settings), state).double())
-    return policies
+        torso = nn.Sequential(
+            layer_init(nn.Linear(args.obs_dim, hidden)), nn.Tanh(), layer_init(nn.Linear(hidden, hidden)), nn.Tanh()
+        )
+        actors.append(nn.Sequential(OrderedDict(torso=torso, head=make_head(fields, hidden, 1))).double())
+        if log_std is not None:
+            nn.init.constant_(actors[-1].head.log_std, log_std)
+    return actors, {name: value.detach() for name, value in torch.func.stack_module_state(actors)[0].items()}
 
 
-def stacked_actor_parameters(policies: list[BanditPolicy]) -> dict[str, torch.Tensor]:
-    """The actor's parameters of every policy, stacked along a leading initialization axis."""
-    names = [name for name, _ in policies[0].named_parameters() if parameter_group(name)]
-    return {name: torch.stack([dict(p.named_parameters())[name].detach() for p in policies]) for name in names}
+def log_pi(actor: nn.Module, params: dict, state: torch.Tensor, samples: torch.Tensor | None = None) -> torch.Tensor:
+    """log pi of samples (n, 1, 1) of the head's distribution as (n,), under params; with None,
+    log p_j of every bin j of a discrete head: the Categorical's normalized logits, the same
+    numbers as log_prob of each bin without its (K, K) broadcast."""
+    distribution = torch.func.functional_call(actor, params, (state,))
+    return distribution.base_dist.logits.flatten() if samples is None else distribution.log_prob(samples).squeeze(-1)
 
 
-def score_grams(
-    base: BanditPolicy, params: dict[str, torch.Tensor], samples: torch.Tensor | None = None
-) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """For each initialization i (leading axis of params and of samples, (N, n, 1, 1);
-    samples None: every bin of a discrete head): log pi(sample_k) for every k, and per
-    parameter group the Gram matrix S S^T of the scores S[k] = grad log pi(sample_k). The
-    Gram matrices are all the exact moments need (see estimator_moments).
-
-    They are computed without forming S (n x 18k numbers per initialization): at one state,
-    the gradient of log pi_k with respect to a Linear layer y = W x + b is delta_k x^T and
-    delta_k, with delta_k = d log pi_k / dy, so over that layer's parameters
-    <grad log pi_j, grad log pi_k> = (delta_j . delta_k) (|x|^2 + 1). The deltas come from
-    torch.func.jacrev with respect to zero perturbations added to each layer's output (a
-    forward hook), the inputs x from the same hook; any parameter outside a Linear (the
-    gaussian's log-std) is differentiated directly. All autograd, vectorized over the
-    initializations with torch.func.vmap."""
-    linears = {
-        name: module
-        for name, module in base.named_modules()
-        if isinstance(module, nn.Linear) and parameter_group(f"{name}.weight") and f"{name}.weight" in params
-    }
-    in_linear = {f"{name}.{kind}" for name in linears for kind in ("weight", "bias")}
-    dtype = next(iter(params.values())).dtype
-
-    def log_pi(other, linear_params, points, perturbations):
-        layer_inputs = {}
-
-        def perturb(name):
-            def hook(module, inputs, output):
-                if name in layer_inputs:  # the identity assumes one call per forward
-                    raise RuntimeError(f"{name} ran twice in one forward")
-                layer_inputs[name] = inputs[0]
-                return output + perturbations[name]
-
-            return hook
-
-        handles = [module.register_forward_hook(perturb(name)) for name, module in linears.items()]
-        try:
-            log_probs = torch.func.functional_call(base, {**other, **linear_params}, (points,))
-        finally:
-            for handle in handles:
-                handle.remove()
-        return log_probs, (log_probs, layer_inputs)
+def score_grams(actor, params, state, samples=None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """For each initialization i (leading axis of params and of samples, (N, n, 1, 1); None:
+    every bin of a discrete head): log pi(sample_k) for every k, and per parameter group the
+    Gram matrix S S^T of the scores S[k] = grad log pi(sample_k), all that the exact moments
+    need (see estimator_moments). Computed without forming S (n x 18k numbers per
+    initialization): a Linear layer y = W x + b has grad_W log pi_k = delta_k x^T and
+    grad_b log pi_k = delta_k, delta_k = d log pi_k / dy, so over its parameters
+    <grad log pi_j, grad log pi_k> = (delta_j . delta_k) (|x|^2 + 1). The deltas are the
+    Jacobian with respect to the biases; the inputs x are the state, the first hidden layer
+    and the torso's features (every head applies its one Linear to them). A parameter outside
+    a Linear (the gaussian's log-std) is differentiated directly."""
 
     def one_initialization(theta, points):
-        other = {name: value for name, value in theta.items() if name not in in_linear}
-        linear_params = {name: value for name, value in theta.items() if name in in_linear}
-        zeros = {name: torch.zeros(1, module.out_features, dtype=dtype) for name, module in linears.items()}
-        (other_jacobian, deltas), (log_probs, layer_inputs) = torch.func.jacrev(log_pi, argnums=(0, 3), has_aux=True)(
-            other, linear_params, points, zeros
-        )
-        grams = {group: 0.0 for group in PARAMETER_GROUPS}
-        for name in linears:
-            delta = deltas[name].flatten(1)  # (n, out_features)
-            input_norm = (layer_inputs[name] ** 2).sum()
-            grams[parameter_group(f"{name}.weight")] += (delta @ delta.T) * (input_norm + 1.0)
-        for name, jacobian in other_jacobian.items():
-            scores = jacobian.flatten(1)
-            grams[parameter_group(name)] += scores @ scores.T
-        return log_probs, grams
+        others = {name: value for name, value in theta.items() if not name.endswith(".weight")}
+        jacobians = torch.func.jacrev(lambda others: log_pi(actor, theta | others, state, points))(others)
+        hidden = torch.tanh(F.linear(state, theta["torso.0.weight"], theta["torso.0.bias"]))
+        features = torch.tanh(F.linear(hidden, theta["torso.2.weight"], theta["torso.2.bias"]))
+        inputs = {"torso.0.bias": state, "torso.2.bias": hidden} | {
+            n: features for n in others if n.startswith("head.")
+        }
+        grams = dict.fromkeys(PARAMETER_GROUPS, 0.0)
+        for name, jacobian in jacobians.items():  # (n, size); for a bias, the deltas
+            gram = jacobian @ jacobian.T
+            if name.endswith(".bias"):
+                gram = gram * ((inputs[name] ** 2).sum() + 1.0)
+            grams["output" if name.startswith("head.") else "torso"] += gram
+        return log_pi(actor, theta, state, points), grams
 
     return torch.func.vmap(one_initialization, in_dims=(0, None if samples is None else 0))(params, samples)
 
 
-def estimator_moments(
-    weights: torch.Tensor, rewards: torch.Tensor, grams: dict[str, torch.Tensor]
-) -> dict[str, torch.Tensor]:
+def estimator_moments(weights: torch.Tensor, rewards: torch.Tensor, grams: dict) -> dict[str, torch.Tensor]:
     """Exact moments of the score-function estimator g = r(a) grad log pi(a), a ~ pi (the
     paper's eq. 13), per initialization: weights (N, n) are the probabilities of the
     enumerated actions (or quadrature weights), rewards (N, n) r(a) with any baseline
@@ -603,8 +489,7 @@ def estimator_moments(
     E g = sum_k w_k r_k S_k, so |E g|^2 = (w r)^T S S^T (w r), and
     tr Var g = sum_k w_k r_k^2 |S_k|^2 - |E g|^2: eq. 14's first line, without the
     p(j) ~ 1/K approximation and without assuming E g = 0, summed over the parameters."""
-    weighted = weights * rewards
-    moments = {}
+    weighted, moments = weights * rewards, {}
     for group in PARAMETER_GROUPS:
         gram = grams[group]
         second_moment = (weighted * rewards * gram.diagonal(dim1=-2, dim2=-1)).sum(-1)
@@ -621,190 +506,108 @@ def quadratic_reward(actions: torch.Tensor, peak: float) -> torch.Tensor:
     return 1.0 - (actions - peak) ** 2
 
 
-def monte_carlo_variance(
-    policy: BanditPolicy, reward_of_action, baseline: float, num_samples: int, seed: int
-) -> tuple[float, float]:
+def monte_carlo(actor, state, reward_of_action, baseline, seed, num_samples, batch_size=1, actions=None):
     """tr Var g estimated the way a training step meets g, independently of the enumeration:
     actions sampled by the head's own dist.sample(), g = (r(a) - b) grad log pi(a) by ordinary
-    backward passes (one per distinct sample: a bin drawn twice has the same gradient).
-    Returns the unbiased estimate sum_n |g_n - mean g|^2 / (n - 1) and its standard error,
-    the standard deviation of |g_n - mean g|^2 over sqrt(n) (delta method)."""
+    backward passes. A discrete head (actions: its bins') needs one per distinct bin drawn. The
+    gaussian's single estimates are heavy-tailed: it differentiates minibatch means G_m of
+    batch_size samples, one pass each as in a training step, Var G = Var g / batch_size; they
+    are close to normal, so their standard error is well calibrated. Returns the unbiased
+    sum |g - mean g|^2 / (n - 1) and its standard error, sd(|g - mean g|^2) / sqrt(n)."""
     torch.manual_seed(seed)
-    parameters = [value for name, value in policy.named_parameters() if parameter_group(name)]
-    with torch.no_grad():
-        samples = policy.distribution().sample((num_samples,)).flatten()
-    distinct, counts = torch.unique(samples, return_counts=True)
-    if len(distinct) == 1:  # every sample in one bin: no spread seen (rounding would leave ~1e-44)
-        return 0.0, 0.0
-    rows = []
-    for value in distinct:
-        gradient = torch.autograd.grad(policy(value.view(1, 1, 1)).sum(), parameters)
-        rows.append(torch.cat([part.flatten() for part in gradient]))
-    coefficients = reward_of_action(policy.agent.to_unit_action(distinct)) - baseline
-    estimates = coefficients[:, None] * torch.stack(rows)  # g for each distinct sample
-    counts = counts.to(estimates.dtype)
-    mean = (counts[:, None] * estimates).sum(0) / num_samples
-    deviations = ((estimates - mean) ** 2).sum(1)
-    variance = (counts * deviations).sum() / (num_samples - 1)
-    mean_deviation = (counts * deviations).sum() / num_samples
-    spread = ((counts * (deviations - mean_deviation) ** 2).sum() / (num_samples - 1)).sqrt()
-    return variance.item(), (spread / math.sqrt(num_samples)).item()
+    parameters = list(actor.parameters())
 
+    def gradient(output):
+        return torch.cat([part.flatten() for part in torch.autograd.grad(output, parameters)])
 
-def monte_carlo_variance_minibatch(
-    policy: BanditPolicy, reward_of_action, baseline: float, num_samples: int, batch_size: int, seed: int
-) -> tuple[float, float]:
-    """The same check for a head with a continuous sample space (the gaussian), where single
-    estimates are heavy-tailed and every sample needs its own backward pass. Actions are
-    sampled in minibatches of batch_size; each minibatch's mean estimate is one ordinary
-    backward pass, as in a training step. Its variance is Var[g] / batch_size, so
-    tr Var g ~ batch_size * sum_m |G_m - mean G|^2 / (M - 1), with standard error
-    batch_size * sd(|G_m - mean G|^2) / sqrt(M); minibatch means are close to normal, so
-    this error is well calibrated where a per-sample one is not."""
-    torch.manual_seed(seed)
-    parameters = [value for name, value in policy.named_parameters() if parameter_group(name)]
-    rows = []
-    for _ in range(num_samples // batch_size):
+    if actions is not None:
         with torch.no_grad():
-            samples = policy.distribution().sample((batch_size,))  # (batch, 1, 1)
-        coefficients = reward_of_action(policy.agent.to_unit_action(samples).flatten()) - baseline
-        gradient = torch.autograd.grad((coefficients * policy(samples)).mean(), parameters)
-        rows.append(torch.cat([part.flatten() for part in gradient]))
-    means = torch.stack(rows)
-    deviations = ((means - means.mean(0)) ** 2).sum(1)
-    variance = batch_size * deviations.sum() / (len(rows) - 1)
-    standard_error = batch_size * deviations.std() / math.sqrt(len(rows))
-    return variance.item(), standard_error.item()
+            samples = actor(state).sample((num_samples,)).flatten()
+        distinct, counts = torch.unique(samples, return_counts=True)
+        if len(distinct) == 1:  # every sample in one bin: no spread seen (rounding would leave ~1e-44)
+            return 0.0, 0.0
+        scores = torch.stack([gradient(actor(state).log_prob(bin_index.view(1, 1, 1)).sum()) for bin_index in distinct])
+        estimates, counts = (reward_of_action(actions[distinct]) - baseline)[:, None] * scores, counts.double()
+    else:
+        rows = []
+        for _ in range(num_samples // batch_size):
+            with torch.no_grad():
+                samples = actor(state).sample((batch_size,))  # (batch, 1, 1), raw: trained on unclipped
+            coefficients = reward_of_action(samples.flatten().clamp(-1.0, 1.0)) - baseline  # the env sees it clipped
+            rows.append(gradient((coefficients * actor(state).log_prob(samples).squeeze(-1)).mean()))
+        estimates, counts = torch.stack(rows), torch.ones(len(rows), dtype=torch.float64)
+    n = counts.sum()
+    deviations = ((estimates - (counts[:, None] * estimates).sum(0) / n) ** 2).sum(1)
+    variance = (counts * deviations).sum() / (n - 1)
+    spread = ((counts * (deviations - (counts * deviations).sum() / n) ** 2).sum() / (n - 1)).sqrt()
+    return batch_size * variance.item(), batch_size * (spread / n.sqrt()).item()
 
 
-def discrete_head_study(label: str, num_bins: int, args: Args, state: torch.Tensor) -> tuple[dict, list[dict]]:
-    """Every measurement of one discrete head at one K: {setting: {quantity: (N,) array}}
-    and the Monte-Carlo checks."""
-    seeds = range(args.seed, args.seed + args.num_inits)
-    policies = make_policies(head_settings(label, num_bins, args), seeds, state)
-    base = policies[0]
-    params = stacked_actor_parameters(policies)
-    actions = base.agent.to_unit_action(torch.arange(num_bins))  # a_j = -1 + 2j / (K - 1)
-    reward = quadratic_reward(actions, args.reward_peak).expand(len(seeds), -1)
-    constant = torch.full_like(reward, args.constant_reward)
-    results = {}
+def study(label: str, args: Args, state: torch.Tensor, num_bins: int | None, sigma: float | None) -> tuple[dict, list]:
+    """Every measurement of one head, {setting: {quantity: (N,) tensor}}, and the Monte-Carlo
+    checks: a discrete head at K = num_bins, or the gaussian with its log-std set to log sigma.
+    The gaussian has no finite enumeration: its expectations are taken by trapezoid quadrature
+    on quadrature_points nodes over mean +- 8 sigma (spectrally accurate for these smooth
+    Gaussian-weighted integrands; the clip of the action to [-1, 1] in the reward adds a kink,
+    an O(h^2) error)."""
+    discrete, n = sigma is None, args.num_inits
+    actors, params = make_actors(label, num_bins, args, log_std=None if discrete else math.log(sigma))
+    if discrete:  # a_j = -1 + 2j / (K - 1), in float32 as the heads' bins
+        points, actions = None, torch.linspace(-1.0, 1.0, num_bins).double().expand(n, -1)
+    else:
+        nodes = torch.linspace(-8.0, 8.0, args.quadrature_points, dtype=torch.float64)
+        quadrature = torch.exp(-0.5 * nodes**2)
+        quadrature[[0, -1]] *= 0.5
+        quadrature = (quadrature / quadrature.sum()).expand(n, -1)  # normalized: sum w = 1 exactly
+        with torch.no_grad():
+            means = torch.stack([actor(state).base_dist.loc.flatten() for actor in actors])  # (N, 1)
+        points = (means + sigma * nodes).view(n, -1, 1, 1)  # raw samples; the environment sees them clipped
+        actions = points.flatten(1).clamp(-1.0, 1.0)
+    reward = quadratic_reward(actions, args.reward_peak)
 
     def measure(theta: dict[str, torch.Tensor]) -> tuple[dict, dict]:
+        """The moments under the paper's r(a) = R, and under the quadratic reward with the baseline b = E[r]."""
         with torch.no_grad():
-            log_probs, grams = score_grams(base, theta)
-        probs = log_probs.exp()
-        expected_reward = (probs * reward).sum(-1, keepdim=True)
-        at_constant = estimator_moments(probs, constant, grams)
-        quadratic = estimator_moments(probs, reward - expected_reward, grams)  # baseline b = E[r]
-        quadratic["tr_var_no_baseline"] = estimator_moments(probs, reward, grams)["tr_var"]
-        quadratic["tr_var_constant"] = at_constant["tr_var"]  # how sharp: sum_j p_j |grad log p_j|^2 R^2
+            log_probs, grams = score_grams(actors[0], theta, state, points)
+        weights = log_probs.exp() if discrete else quadrature
+        expected_reward = (weights * reward).sum(-1, keepdim=True)
+        at_constant = estimator_moments(weights, torch.full_like(reward, args.constant_reward), grams)
+        quadratic = estimator_moments(weights, reward - expected_reward, grams)
+        quadratic["tr_var_no_baseline"] = estimator_moments(weights, reward, grams)["tr_var"]
         quadratic["expected_reward"] = expected_reward.squeeze(-1)
-        quadratic["modal_mass"] = probs.max(-1).values
+        if discrete:  # how sharp the policy is: sum_j p_j |grad log p_j|^2 R^2, and its modal mass
+            quadratic["tr_var_constant"], quadratic["modal_mass"] = at_constant["tr_var"], weights.max(-1).values
         return at_constant, quadratic
 
-    results["constant_init"], results["quadratic_init"] = measure(params)
-
-    checks = []
-    for index in range(min(args.mc_inits, len(seeds))):
-        expected = float(results["quadratic_init"]["expected_reward"][index])
-        for setting, reward_of_action, baseline in (
-            ("constant_init", lambda a: torch.full_like(a, args.constant_reward), 0.0),
-            ("quadratic_init", lambda a: quadratic_reward(a, args.reward_peak), expected),
-        ):
-            estimate, standard_error = monte_carlo_variance(
-                policies[index], reward_of_action, baseline, args.mc_samples, seed=args.seed + 7919 * (index + 1)
-            )
+    settings = ("constant_init", "quadratic_init") if discrete else ("gaussian_constant", "gaussian_quadratic")
+    results, checks = dict(zip(settings, measure(params), strict=True)), []
+    rewards = (lambda a: torch.full_like(a, args.constant_reward), lambda a: quadratic_reward(a, args.reward_peak))
+    if discrete:
+        sampling = dict(num_samples=args.mc_samples, actions=actions[0])
+    else:
+        sampling = dict(num_samples=args.gaussian_mc_samples, batch_size=args.gaussian_mc_batch_size)
+    for index in range(args.mc_inits):
+        seed = args.seed + (7919 * (index + 1) if discrete else 104729 * (index + 1) + round(1e6 * sigma))
+        baselines = (0.0, float(results[settings[1]]["expected_reward"][index]))
+        for setting, reward_of_action, baseline in zip(settings, rewards, baselines, strict=True):
+            estimate, error = monte_carlo(actors[index], state, reward_of_action, baseline, seed, **sampling)
             exact = float(results[setting]["tr_var"][index])
-            checks.append(
-                {
-                    "setting": setting,
-                    "head": label,
-                    "num_bins": num_bins,
-                    "init": index,
-                    "exact": exact,
-                    "monte_carlo": estimate,
-                    "standard_error": standard_error,
-                    "z": (estimate - exact) / standard_error if standard_error > 0 else None,  # None: no spread seen
-                }
-            )
-
-    if args.train_steps:
+            z = (estimate - exact) / error if error > 0 else None  # None: no spread seen
+            checks.append(dict(setting=setting, head=label, num_bins=num_bins, sigma=sigma, init=index, exact=exact,
+                               monte_carlo=estimate, standard_error=error, z=z))  # fmt: skip
+    if discrete:
         # Exact expected-gradient ascent on J = sum_j p_j r(a_j) (no sampling noise): one Adam
         # over the stacked parameters of all initializations is N independent Adams, since
         # Adam acts elementwise and the sum of the N objectives separates.
         theta = {name: value.clone().requires_grad_() for name, value in params.items()}
         optimizer = torch.optim.Adam(theta.values(), lr=args.learning_rate, eps=1e-5, fused=True)
-        log_pi = torch.func.vmap(lambda t: torch.func.functional_call(base, t, ()))
-        for step in range(1, max(args.train_steps) + 1):
-            objective = (log_pi(theta).exp() * reward).sum()
+        every_log_pi = torch.func.vmap(lambda t: log_pi(actors[0], t, state))
+        for step in range(1, max(args.train_steps, default=0) + 1):
             optimizer.zero_grad()
-            (-objective).backward()
+            (-(every_log_pi(theta).exp() * reward).sum()).backward()
             optimizer.step()
             if step in args.train_steps:
-                detached = {name: value.detach() for name, value in theta.items()}
-                results[f"quadratic_trained{step}"] = measure(detached)[1]
-    return results, checks
-
-
-def gaussian_study(sigma: float, args: Args, state: torch.Tensor) -> tuple[dict, list[dict]]:
-    """The gaussian head with its log-std set to log sigma. It has no finite enumeration:
-    expectations are taken by trapezoid quadrature on quadrature_points nodes over
-    mean +- 8 sigma (spectrally accurate for these smooth Gaussian-weighted integrands; the
-    clip of the action to [-1, 1] in the reward adds a kink, an O(h^2) error), and checked
-    against Monte Carlo on sampled actions."""
-    seeds = range(args.seed, args.seed + args.num_inits)
-    policies = make_policies(HeadSettings("gaussian", 2, hidden_size=args.hidden_size), seeds, state)
-    for policy in policies:
-        with torch.no_grad():
-            policy.agent.head.log_std.fill_(math.log(sigma))
-    base = policies[0]
-    params = stacked_actor_parameters(policies)
-    with torch.no_grad():
-        means = torch.stack([policy.distribution().base_dist.loc.flatten() for policy in policies])  # (N, 1)
-    nodes = torch.linspace(-8.0, 8.0, args.quadrature_points, dtype=torch.float64)
-    weights = torch.exp(-0.5 * nodes**2)
-    weights[0] *= 0.5
-    weights[-1] *= 0.5
-    weights = (weights / weights.sum()).expand(len(seeds), -1)  # normalized: sum w = 1 exactly
-    samples = (means + sigma * nodes).view(len(seeds), -1, 1, 1)  # raw samples; the env sees them clipped
-    with torch.no_grad():
-        _, grams = score_grams(base, params, samples)
-    reward = quadratic_reward(samples.flatten(1).clamp(-1.0, 1.0), args.reward_peak)
-    expected_reward = (weights * reward).sum(-1, keepdim=True)
-    at_constant = estimator_moments(weights, torch.full_like(reward, args.constant_reward), grams)
-    quadratic = estimator_moments(weights, reward - expected_reward, grams)
-    quadratic["tr_var_no_baseline"] = estimator_moments(weights, reward, grams)["tr_var"]
-    quadratic["expected_reward"] = expected_reward.squeeze(-1)
-    results = {"gaussian_constant": at_constant, "gaussian_quadratic": quadratic}
-
-    checks = []
-    for index in range(min(args.mc_inits, len(seeds))):
-        expected = float(expected_reward[index])
-        for setting, reward_of_action, baseline in (
-            ("gaussian_constant", lambda a: torch.full_like(a, args.constant_reward), 0.0),
-            ("gaussian_quadratic", lambda a: quadratic_reward(a, args.reward_peak), expected),
-        ):
-            estimate, standard_error = monte_carlo_variance_minibatch(
-                policies[index],
-                reward_of_action,
-                baseline,
-                args.gaussian_mc_samples,
-                args.gaussian_mc_batch_size,
-                seed=args.seed + 104729 * (index + 1) + round(1e6 * sigma),
-            )
-            exact = float(results[setting]["tr_var"][index])
-            checks.append(
-                {
-                    "setting": setting,
-                    "head": "gaussian",
-                    "sigma": sigma,
-                    "init": index,
-                    "exact": exact,
-                    "monte_carlo": estimate,
-                    "standard_error": standard_error,
-                    "z": (estimate - exact) / standard_error if standard_error > 0 else None,  # None: no spread seen
-                }
-            )
+                results[f"quadratic_trained{step}"] = measure({name: v.detach() for name, v in theta.items()})[1]
     return results, checks
 
 
@@ -812,270 +615,137 @@ def gaussian_study(sigma: float, args: Args, state: torch.Tensor) -> tuple[dict,
 # Statistics over initializations, tables, files.
 # ======================================================================================
 
-SETTINGS = {
-    "constant_init": "the paper's setting: r(a) = R, freshly initialized network",
-    "quadratic_init": "r(a) = 1 - (a - peak)^2 with the baseline b = E[r], freshly initialized network",
-    "quadratic_trained<steps>": "the same after that many steps of exact expected-gradient Adam on E[r]",
-    "gaussian_constant": "gaussian head, log-std = log sigma, r(a) = R, freshly initialized",
-    "gaussian_quadratic": "gaussian head, log-std = log sigma, r(clip(a)) quadratic with baseline E[r]",
-}
-QUANTITIES = {
-    "tr_var": "tr Var[g] over all actor parameters (the estimator's total variance)",
-    "tr_var_output": "its part over the head's output layer (and the gaussian's log-std)",
-    "tr_var_torso": "its part over the torso (Agent.actor_torso)",
-    "mean_sq": "|E g|^2, the squared norm of the true gradient",
-    "mean_sq_output": "|E g|^2 over the output layer",
-    "mean_sq_torso": "|E g|^2 over the torso",
-    "snr": "signal-to-noise ratio |E g|^2 / tr Var[g] of one sampled estimate",
-    "tr_var_no_baseline": "tr Var[g] of the same reward without the baseline",
-    "tr_var_constant": "tr Var[g] of this policy under r(a) = R: R^2 times the trace of its Fisher information",
-    "expected_reward": "E[r] under the policy",
-    "modal_mass": "probability of the most likely bin",
-}
-
-
-def summarize(values: np.ndarray) -> dict[str, float]:
-    q25, median, q75 = np.percentile(values, [25, 50, 75])
-    return {
-        "n": int(values.size),
-        "mean": float(values.mean()),
-        "std": float(values.std(ddof=1)) if values.size > 1 else 0.0,
-        "median": float(median),
-        "q25": float(q25),
-        "q75": float(q75),
-        "min": float(values.min()),
-        "max": float(values.max()),
-    }
+STATISTICS = ("mean", "std", "median", "q25", "q75", "min", "max")  # over the initializations
 
 
 def make_records(results: dict, head: str, num_bins: int | None, sigma: float | None) -> list[dict]:
+    """One record per setting and quantity: its statistics and values over the initializations.
+    Settings: constant_init, the paper's r(a) = R at initialization; quadratic_init,
+    r(a) = 1 - (a - peak)^2 with the baseline b = E[r]; quadratic_trained<steps>, the same
+    after that many steps of exact expected-gradient Adam; gaussian_constant and
+    gaussian_quadratic, the gaussian head (log-std = log sigma, r of the clipped action).
+    Quantities: tr_var, tr Var[g] over all actor parameters, and its parts tr_var_output (the
+    head's Linear, and the gaussian's log-std) and tr_var_torso; mean_sq(_output, _torso),
+    |E g|^2; snr, |E g|^2 / tr Var[g]; tr_var_no_baseline; tr_var_constant, the policy's
+    tr Var[g] under r = R (R^2 times the trace of its Fisher information); expected_reward;
+    modal_mass, the probability of the most likely bin."""
     records = []
     for setting, quantities in results.items():
         for quantity, values in quantities.items():
-            values = values.detach().numpy()
-            records.append(
-                {"setting": setting, "head": head, "num_bins": num_bins, "sigma": sigma, "quantity": quantity}
-                | summarize(values)
-                | {"values": values.tolist()}
-            )
+            values = values.numpy()
+            statistics = [values.mean(), values.std(ddof=1), *np.percentile(values, [50, 25, 75]), values.min(), values.max()]  # fmt: skip
+            record = {"setting": setting, "head": head, "num_bins": num_bins, "sigma": sigma, "quantity": quantity}
+            record |= {"n": values.size} | {name: float(s) for name, s in zip(STATISTICS, statistics, strict=True)}
+            records.append(record | {"values": values.tolist()})
     return records
 
 
-def number(value: float) -> str:
-    return f"{value:.3g}"
-
-
-def lookup(records: list[dict]) -> dict:
-    return {(r["setting"], r["head"], r["num_bins"], r["sigma"], r["quantity"]): r for r in records}
-
-
-def markdown_table(header: list[str], rows: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    lines += ["| " + " | ".join(row) + " |" for row in rows]
-    return "\n".join(lines)
-
-
-def discrete_tables(records: list[dict], checks: list[dict], args: Args) -> list[str]:
-    """Markdown tables, rows K and columns heads, each with a title line."""
-    table = lookup(records)
-    heads = list(args.heads)
-
-    def pivot(title: str, setting: str, cell) -> str:
-        rows = []
-        for num_bins in args.num_bins:
-            row = [str(num_bins)]
-            for head in heads:
-
-                def get(quantity, _head=head, _k=num_bins):
-                    return table[(setting, _head, _k, None, quantity)]
-
-                row.append(cell(get))
-            rows.append(row)
-        return f"**{title}**\n\n" + markdown_table(["K"] + heads, rows)
-
-    n, reward = args.num_inits, number(args.constant_reward)
+def make_tables(records: list[dict], checks: list[dict], args: Args) -> list[tuple[str, list[str], list[list[str]]]]:
+    """(title, header, rows) of each table: for the discrete heads rows K and columns heads, a
+    cell a str.format template over that head and K's {quantity: record}; then the gaussian."""
+    cells = {}  # {(setting, head, num_bins, sigma): {quantity: record}}
+    for r in records:
+        cells.setdefault((r["setting"], r["head"], r["num_bins"], r["sigma"]), {})[r["quantity"]] = r
+    heads, ks, n = list(args.heads), args.num_bins, args.num_inits
+    when = {"quadratic_init": "at initialization"}
+    when |= {f"quadratic_trained{s}": f"after {s} Adam steps (lr {args.learning_rate:.3g})" for s in sorted(args.train_steps)}  # fmt: skip
+    specs = [  # (title, setting, template)
+        (f"Paper's setting (r(a) = {args.constant_reward:.3g}, at initialization): tr Var[g], mean ± std over {n} initializations", "constant_init", "{tr_var[mean]:.3g} ± {tr_var[std]:.3g}"),
+        ("Paper's setting: tr Var[g], median [25 %, 75 %]", "constant_init", "{tr_var[median]:.3g} [{tr_var[q25]:.3g}, {tr_var[q75]:.3g}]"),
+        ("Paper's setting: tr Var[g] over the output layer / over the torso (means)", "constant_init", "{tr_var_output[mean]:.3g} / {tr_var_torso[mean]:.3g}"),
+    ]  # fmt: skip
+    for setting, moment in when.items():
+        specs.append((f"r(a) = 1 - (a - {args.reward_peak:.3g})^2 with baseline E[r], {moment}: tr Var[g] mean | SNR median", setting, "{tr_var[mean]:.3g} | {snr[median]:.3g}"))  # fmt: skip
+        specs.append((f"The policy {moment}: E[r] | modal mass | tr Var[g] under r = R (means)", setting, "{expected_reward[mean]:.3f} | {modal_mass[mean]:.2f} | {tr_var_constant[mean]:.3g}"))  # fmt: skip
     tables = [
-        pivot(
-            f"Paper's setting (r(a) = {reward}, at initialization): tr Var[g], mean ± std over {n} initializations",
-            "constant_init",
-            lambda get: f"{number(get('tr_var')['mean'])} ± {number(get('tr_var')['std'])}",
-        ),
-        pivot(
-            "Paper's setting: tr Var[g], median [25 %, 75 %]",
-            "constant_init",
-            lambda get: (
-                f"{number(get('tr_var')['median'])} [{number(get('tr_var')['q25'])}, {number(get('tr_var')['q75'])}]"
-            ),
-        ),
-        pivot(
-            "Paper's setting: tr Var[g] over the output layer / over the torso (means)",
-            "constant_init",
-            lambda get: f"{number(get('tr_var_output')['mean'])} / {number(get('tr_var_torso')['mean'])}",
-        ),
+        (
+            title,
+            ["K", *heads],
+            [[str(k)] + [template.format(**cells[(setting, h, k, None)]) for h in heads] for k in ks],
+        )
+        for title, setting, template in specs
     ]
-    if checks:
-        by_cell = {}
-        for check in checks:
-            by_cell.setdefault((check["head"], check["num_bins"]), []).append(check)
-        rows = []
-        for num_bins in args.num_bins:
-            row = [str(num_bins)]
-            for head in heads:
-                zs = by_cell.get((head, num_bins), [])
-                row.append(", ".join("all one bin" if c["standard_error"] == 0 else f"{c['z']:+.1f}" for c in zs))
-            rows.append(row)
-        tables.append(
-            f"**Monte-Carlo check: (MC - exact) / SE, r = R then quadratic, for the first {args.mc_inits} "
-            f"initialization(s), {args.mc_samples} samples each**\n\n" + markdown_table(["K"] + heads, rows)
-        )
-    peak = number(args.reward_peak)
-    snapshots = [("quadratic_init", "at initialization")] + [
-        (f"quadratic_trained{steps}", f"after {steps} Adam steps (lr {number(args.learning_rate)})")
-        for steps in sorted(args.train_steps)
-    ]
-    for setting, when in snapshots:
-        tables.append(
-            pivot(
-                f"r(a) = 1 - (a - {peak})^2 with baseline E[r], {when}: tr Var[g] mean | SNR median",
-                setting,
-                lambda get: f"{number(get('tr_var')['mean'])} &#124; {number(get('snr')['median'])}",
-            )
-        )
-        tables.append(
-            pivot(
-                f"The policy {when}: E[r] | modal mass | tr Var[g] under r = R (means)",
-                setting,
-                lambda get: (
-                    f"{get('expected_reward')['mean']:.3f} &#124; {get('modal_mass')['mean']:.2f} "
-                    f"&#124; {number(get('tr_var_constant')['mean'])}"
-                ),
-            ),
-        )
-    return tables
 
+    def z_scores(no_spread: str, **where) -> str:
+        chosen = [check for check in checks if all(check[key] == value for key, value in where.items())]
+        return ", ".join(no_spread if check["z"] is None else f"{check['z']:+.1f}" for check in chosen)
 
-def gaussian_table(records: list[dict], checks: list[dict], args: Args) -> str:
-    table = lookup(records)
+    if args.mc_inits:
+        title = f"Monte-Carlo check: (MC - exact) / SE, r = R then quadratic, for the first {args.mc_inits} initialization(s), {args.mc_samples} samples each"  # fmt: skip
+        tables.insert(3, (title, ["K", *heads], [[str(k)] + [z_scores("all one bin", head=h, num_bins=k) for h in heads] for k in ks]))  # fmt: skip
+    columns = {  # c: r = R, q: the quadratic reward with baseline
+        "sigma": "{sigma:.3g}",
+        "tr Var (r = R) mean ± std": "{c[tr_var][mean]:.3g} ± {c[tr_var][std]:.3g}",
+        "output / torso": "{c[tr_var_output][mean]:.3g} / {c[tr_var_torso][mean]:.3g}",
+        "tr Var quadratic": "{q[tr_var][mean]:.3g}",
+        "SNR median": "{q[snr][median]:.3g}",
+        "E[r]": "{q[expected_reward][mean]:.3f}",
+    }
     rows = []
-    for sigma in args.sigmas:
-        constant = {
-            q: table[("gaussian_constant", "gaussian", None, sigma, q)]
-            for q in ("tr_var", "tr_var_output", "tr_var_torso")
-        }
-        quadratic = {
-            q: table[("gaussian_quadratic", "gaussian", None, sigma, q)] for q in ("tr_var", "snr", "expected_reward")
-        }
-        zs = [c for c in checks if c["sigma"] == sigma]
-        rows.append(
-            [
-                number(sigma),
-                f"{number(constant['tr_var']['mean'])} ± {number(constant['tr_var']['std'])}",
-                f"{number(constant['tr_var_output']['mean'])} / {number(constant['tr_var_torso']['mean'])}",
-                number(quadratic["tr_var"]["mean"]),
-                number(quadratic["snr"]["median"]),
-                f"{quadratic['expected_reward']['mean']:.3f}",
-                ", ".join("no spread" if c["standard_error"] == 0 else f"{c['z']:+.1f}" for c in zs),
-            ]
-        )
-    header = ["sigma", "tr Var (r = R) mean ± std", "output / torso", "tr Var quadratic", "SNR median", "E[r]", "MC z"]
-    return (
-        f"**Gaussian reference (log-std = log sigma, at initialization, {args.num_inits} initializations; "
-        f"quadrature; MC z = (MC - exact) / SE, r = R then quadratic)**\n\n" + markdown_table(header, rows)
-    )
+    for s in args.sigmas:
+        c, q = cells[("gaussian_constant", "gaussian", None, s)], cells[("gaussian_quadratic", "gaussian", None, s)]
+        rows.append([template.format(sigma=s, c=c, q=q) for template in columns.values()])
+        rows[-1].append(z_scores("no spread", head="gaussian", sigma=s))
+    title = f"Gaussian reference (log-std = log sigma, at initialization, {n} initializations; quadrature; MC z = (MC - exact) / SE, r = R then quadratic)"  # fmt: skip
+    return tables + [(title, [*columns, "MC z"], rows)]
 
 
-CSV_COLUMNS = (
-    "setting",
-    "head",
-    "num_bins",
-    "sigma",
-    "quantity",
-    "n",
-    "mean",
-    "std",
-    "median",
-    "q25",
-    "q75",
-    "min",
-    "max",
-)
-CHECK_COLUMNS = ("setting", "head", "num_bins", "sigma", "init", "exact", "monte_carlo", "standard_error", "z")
+def render(table: tuple[str, list[str], list[list[str]]], console: bool) -> str:
+    """A table as Markdown. On the console its columns are padded to line up; in a file a "|"
+    inside a cell is written &#124;, which Markdown shows as "|" without splitting the cell."""
+    title, header, rows = table
+    grid = [header, *rows]
+    if console:
+        widths = [max(len(row[column]) for row in grid) for column in range(len(header))]
+    else:
+        widths, grid = [1] * len(header), [[cell.replace("|", "&#124;") for cell in row] for row in grid]
+    lines = ["| " + " | ".join(cell.ljust(w) for cell, w in zip(row, widths, strict=True)) + " |" for row in grid]
+    lines.insert(1, "|" + "|".join("-" * (w + 2) for w in widths) + "|")
+    return f"**{title}**\n\n" + "\n".join(lines)
 
 
-def write_csv(path: str, rows: list[dict], columns: tuple[str, ...]) -> None:
+def write_csv(path: str, rows: list[dict]) -> None:
+    """Every key of the rows but the per-initialization values; None as an empty field."""
     with open(path, "w", newline="") as file:
-        writer = csv.DictWriter(file, fieldnames=columns, extrasaction="ignore")
+        writer = csv.DictWriter(file, fieldnames=[key for key in rows[0] if key != "values"], extrasaction="ignore")
         writer.writeheader()
-        for row in rows:
-            writer.writerow({column: "" if row.get(column) is None else row.get(column) for column in columns})
-
-
-def write_tensorboard(directory: str, records: list[dict]) -> None:
-    """One TensorBoard run per head (so the heads overlay in each chart), tags
-    <setting>/<quantity>_<mean|median>; the step is K, and for the gaussian 1 / sigma."""
-    from torch.utils.tensorboard import SummaryWriter  # imported here: TensorBoard stays optional for imports
-
-    shutil.rmtree(directory, ignore_errors=True)  # this script's own folder: no stale points from a rerun
-    writers = {}
-    for record in records:
-        head = record["head"]
-        if head not in writers:
-            writers[head] = SummaryWriter(os.path.join(directory, head))
-        step = record["num_bins"] if record["sigma"] is None else round(1.0 / record["sigma"])
-        for statistic in ("mean", "median"):
-            value = record[statistic]
-            if math.isfinite(value):
-                writers[head].add_scalar(f"{record['setting']}/{record['quantity']}_{statistic}", value, step)
-    for writer in writers.values():
-        writer.close()
+        writer.writerows({key: "" if value is None else value for key, value in row.items()} for row in rows)
 
 
 def write_plot(path: str, records: list[dict], args: Args) -> bool:
-    """variance_bandit.png, or False when matplotlib is not installed."""
+    """variance_bandit.png: median and interquartile range over the initializations against K
+    (the gaussian: against sigma); False when matplotlib is not installed."""
     try:
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
-        import matplotlib.ticker
     except ImportError:
         return False
-    table = lookup(records)
-    last = f"quadratic_trained{max(args.train_steps)}" if args.train_steps else None
-    panels = [
-        ("constant_init", "tr_var", "paper's setting: tr Var[g] (r = R)"),
-        ("quadratic_init", "snr", "quadratic r, baseline, init: SNR"),
-        ("quadratic_init", "tr_var", "quadratic r, baseline, init: tr Var[g]"),
-    ]
-    if last:
-        panels += [
-            (last, "snr", f"after {max(args.train_steps)} steps: SNR"),
-            (last, "tr_var_constant", f"after {max(args.train_steps)} steps: tr Var[g] under r = R"),
-        ]
+    by_key = {(r["setting"], r["head"], r["num_bins"], r["sigma"], r["quantity"]): r for r in records}
+    last = max(args.train_steps, default=None)
+    panels = [("constant_init", "tr_var", "paper's setting: tr Var[g] (r = R)"), ("quadratic_init", "snr", "quadratic r, baseline, init: SNR"),
+              ("quadratic_init", "tr_var", "quadratic r, baseline, init: tr Var[g]")]  # fmt: skip
+    if last is not None:
+        panels += [(f"quadratic_trained{last}", "snr", f"after {last} steps: SNR"),
+                   (f"quadratic_trained{last}", "tr_var_constant", f"after {last} steps: tr Var[g] under r = R")]  # fmt: skip
     figure, axes = plt.subplots(2, 3, figsize=(15, 8.5))
-    axes = axes.flatten()
-    for axis, (setting, quantity, title) in zip(axes, panels, strict=False):
-        for head in args.heads:
-            rows = [table[(setting, head, k, None, quantity)] for k in args.num_bins]
-            median = [r["median"] for r in rows]
-            axis.plot(args.num_bins, median, marker="o", label=head)
-            axis.fill_between(args.num_bins, [r["q25"] for r in rows], [r["q75"] for r in rows], alpha=0.2)
-        axis.set(title=title, xlabel="K", xscale="log", yscale="log")
-        axis.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())  # only the measured K as ticks
-        axis.set_xticks(list(args.num_bins), [str(k) for k in args.num_bins])
-    axes[0].legend(fontsize=8)
-    axis = axes[len(panels)]
-    for setting, label in (("gaussian_constant", "r = R"), ("gaussian_quadratic", "quadratic r, baseline")):
-        rows = [table[(setting, "gaussian", None, s, "tr_var")] for s in args.sigmas]
-        axis.plot(args.sigmas, [r["median"] for r in rows], marker="o", label=label)
-        axis.fill_between(args.sigmas, [r["q25"] for r in rows], [r["q75"] for r in rows], alpha=0.2)
-    axis.set(title="gaussian reference: tr Var[g]", xlabel="sigma", xscale="log", yscale="log")
-    axis.legend(fontsize=8)
-    for axis in axes[len(panels) + 1 :]:
+    for axis, (setting, quantity, title) in zip(axes.flat, panels + [("gaussian", "tr_var", "gaussian reference: tr Var[g]")], strict=False):  # fmt: skip
+        if setting == "gaussian":
+            xs, curves = args.sigmas, [(f"gaussian_{s}", label) for s, label in (("constant", "r = R"), ("quadratic", "quadratic r, baseline"))]  # fmt: skip
+            curves = [(label, [by_key[(s, "gaussian", None, x, quantity)] for x in xs]) for s, label in curves]
+        else:
+            xs, curves = args.num_bins, [(h, [by_key[(setting, h, k, None, quantity)] for k in args.num_bins]) for h in args.heads]  # fmt: skip
+            axis.set_xticks(list(xs), [str(k) for k in xs], minor=False)  # only the measured K as ticks
+            axis.set_xticks([], minor=True)
+        for label, rows in curves:
+            axis.plot(xs, [r["median"] for r in rows], marker="o", label=label)
+            axis.fill_between(xs, [r["q25"] for r in rows], [r["q75"] for r in rows], alpha=0.2)
+        axis.set(title=title, xlabel="sigma" if setting == "gaussian" else "K", xscale="log", yscale="log")
+        axis.legend(fontsize=8)
+    for axis in axes.flat[len(panels) + 1 :]:
         axis.set_visible(False)
-    figure.suptitle(
-        f"Policy-gradient variance on a one-step bandit: median and interquartile range over {args.num_inits} initializations"
-    )
+    figure.suptitle(f"Policy-gradient variance on a one-step bandit: median and interquartile range over {args.num_inits} initializations")  # fmt: skip
     figure.tight_layout()
     figure.savefig(path, dpi=110)
     plt.close(figure)
@@ -1083,90 +753,63 @@ def write_plot(path: str, records: list[dict], args: Args) -> bool:
 
 
 def check_args(args: Args) -> None:
-    if not args.heads:
-        raise UsageError("--heads needs at least one head")
-    if not args.num_bins or min(args.num_bins) < 2:
-        raise UsageError(f"--num-bins needs values of at least 2 (got {args.num_bins})")
-    if args.num_inits < 2:
-        raise UsageError(f"--num-inits must be at least 2 for a spread (got {args.num_inits})")
-    if not 0 <= args.mc_inits <= args.num_inits:
-        raise UsageError(f"--mc-inits must lie in [0, --num-inits] (got {args.mc_inits})")
-    if args.mc_samples < 2:
-        raise UsageError(f"--mc-samples must be at least 2 (got {args.mc_samples})")
-    if args.gaussian_mc_batch_size < 1 or args.gaussian_mc_samples < 2 * args.gaussian_mc_batch_size:
-        raise UsageError("--gaussian-mc-samples must hold at least two minibatches of --gaussian-mc-batch-size")
-    if any(steps < 1 for steps in args.train_steps):
-        raise UsageError(f"--train-steps must be positive (got {args.train_steps})")
-    if not args.sigmas or min(args.sigmas) <= 0:
-        raise UsageError(f"--sigmas must be positive (got {args.sigmas})")
-    if args.quadrature_points < 3:
-        raise UsageError(f"--quadrature-points must be at least 3 (got {args.quadrature_points})")
-    for tau in (args.unimodal_tau, args.gibbs_tau):
-        if tau is not None and not tau > 0:
-            raise UsageError(f"temperatures must be positive (got {tau})")
+    problems = [
+        (not args.heads, "--heads needs at least one head"),
+        (min(args.num_bins, default=0) < 2, f"--num-bins needs values of at least 2 (got {args.num_bins})"),
+        (args.num_inits < 2, f"--num-inits must be at least 2 for a spread (got {args.num_inits})"),
+        (not 0 <= args.mc_inits <= args.num_inits, f"--mc-inits must lie in [0, --num-inits] (got {args.mc_inits})"),
+        (args.mc_samples < 2, f"--mc-samples must be at least 2 (got {args.mc_samples})"),
+        (not 1 <= args.gaussian_mc_batch_size <= args.gaussian_mc_samples / 2, "--gaussian-mc-samples must hold at least two minibatches of --gaussian-mc-batch-size"),
+        (min(args.train_steps, default=1) < 1, f"--train-steps must be positive (got {args.train_steps})"),
+        (not args.learning_rate > 0, f"--learning-rate must be positive (got {args.learning_rate})"),
+        (min(args.sigmas, default=0) <= 0, f"--sigmas must be positive (got {args.sigmas})"),
+        (args.quadrature_points < 3, f"--quadrature-points must be at least 3 (got {args.quadrature_points})"),
+        (min(args.obs_dim, args.hidden_size, args.torch_threads) < 1, "--obs-dim, --hidden-size and --torch-threads must be positive"),
+        (not (args.unimodal_tau or 1) > 0, f"--unimodal-tau must be positive (got {args.unimodal_tau})"),
+        (not (args.gibbs_tau or 1) > 0, f"--gibbs-tau must be positive (got {args.gibbs_tau})"),
+    ]  # fmt: skip
+    for bad, message in problems:
+        if bad:
+            raise UsageError(message)
 
 
 def run(args: Args) -> dict:
     """The whole study: measure, print the tables, write the files; returns the JSON content."""
-    if args.quick:
-        args = dataclasses.replace(args, **QUICK_SETTINGS)
+    args = dataclasses.replace(args, **QUICK_SETTINGS) if args.quick else args
     check_args(args)
     torch.set_num_threads(args.torch_threads)
     os.makedirs(args.output_dir, exist_ok=True)
-    state = fixed_state(args)
-    start = time.time()
-    records, checks = [], []
-    for head in args.heads:
-        for num_bins in args.num_bins:
-            results, head_checks = discrete_head_study(head, num_bins, args, state)
-            records += make_records(results, head, num_bins, None)
-            checks += head_checks
-            print(f"{head:>17} K = {num_bins:2d} measured ({time.time() - start:5.1f} s)", flush=True)
-    gaussian_records, gaussian_checks = [], []
-    for sigma in args.sigmas:
-        results, sigma_checks = gaussian_study(sigma, args, state)
-        gaussian_records += make_records(results, "gaussian", None, sigma)
-        gaussian_checks += sigma_checks
-    print(f"{'gaussian':>17} sigma in {args.sigmas} measured ({time.time() - start:5.1f} s)", flush=True)
+    state = torch.randn(1, args.obs_dim, generator=torch.Generator().manual_seed(args.seed), dtype=torch.float64)
+    start, records, checks = time.time(), [], []
+    cases = [(head, k, None) for head in args.heads for k in args.num_bins] + [
+        ("gaussian", None, s) for s in args.sigmas
+    ]
+    for label, num_bins, sigma in cases:
+        results, case_checks = study(label, args, state, num_bins, sigma)
+        records, checks = records + make_records(results, label, num_bins, sigma), checks + case_checks
+        case = f"K = {num_bins:2d}" if sigma is None else f"sigma = {sigma:g}"
+        print(f"{label:>17} {case} measured ({time.time() - start:5.1f} s)", flush=True)
     seconds = time.time() - start
-
-    tables = discrete_tables(records, checks, args) + [gaussian_table(gaussian_records, gaussian_checks, args)]
-    text = "\n\n".join(tables)
-    print("\n" + text + "\n")
-    records += gaussian_records
-    checks += gaussian_checks
-    all_z = [abs(c["z"]) for c in checks if c["standard_error"] > 0]
-    degenerate = sum(c["standard_error"] == 0 for c in checks)
-    print(
-        f"Monte-Carlo checks: {len(all_z)} with spread, largest |z| = {max(all_z, default=0.0):.2f}; "
-        f"{degenerate} where every sample fell in one bin (the exact variance comes from bins of "
-        f"probability below 1 / samples)"
+    tables = make_tables(records, checks, args)
+    print("\n" + "\n\n".join(render(table, console=True) for table in tables) + "\n")
+    zs = [abs(check["z"]) for check in checks if check["z"] is not None]
+    print(f"Monte-Carlo checks: {len(zs)} with spread, largest |z| = {max(zs, default=0.0):.2f}; {len(checks) - len(zs)} where every sample fell in one bin (the exact variance comes from bins of probability below 1 / samples)")  # fmt: skip
+    command = " ".join(["python", os.path.basename(sys.argv[0]), *sys.argv[1:]])
+    summary = dict(
+        command=command, args=dataclasses.asdict(args), measure_seconds=seconds, torch_version=torch.__version__
     )
-
-    summary = {
-        "command": " ".join(["python", os.path.basename(sys.argv[0]), *sys.argv[1:]]),
-        "args": asdict(args),
-        "measure_seconds": seconds,
-        "torch_version": torch.__version__,
-        "state": state.tolist(),
-        "settings": SETTINGS,
-        "quantities": QUANTITIES,
-        "records": records,
-        "monte_carlo_checks": checks,
-    }
+    summary |= dict(state=state.flatten().tolist(), records=records, monte_carlo_checks=checks)
     with open(os.path.join(args.output_dir, "results.json"), "w") as file:
         json.dump(summary, file, indent=1)
-    write_csv(os.path.join(args.output_dir, "results.csv"), records, CSV_COLUMNS)
-    write_csv(os.path.join(args.output_dir, "monte_carlo_checks.csv"), checks, CHECK_COLUMNS)
     with open(os.path.join(args.output_dir, "tables.md"), "w") as file:
-        file.write(text + "\n")
-    write_tensorboard(os.path.join(args.output_dir, "tensorboard"), records)
-    written = ["results.json", "results.csv", "monte_carlo_checks.csv", "tables.md", "tensorboard/"]
-    if not args.plot:
-        pass
-    elif write_plot(os.path.join(args.output_dir, "variance_bandit.png"), records, args):
+        file.write("\n\n".join(render(table, console=False) for table in tables) + "\n")
+    write_csv(os.path.join(args.output_dir, "results.csv"), records)
+    written = ["results.json", "tables.md", "results.csv"] + ["monte_carlo_checks.csv"] * bool(checks)
+    if checks:
+        write_csv(os.path.join(args.output_dir, "monte_carlo_checks.csv"), checks)
+    if args.plot and write_plot(os.path.join(args.output_dir, "variance_bandit.png"), records, args):
         written.append("variance_bandit.png")
-    else:
+    elif args.plot:
         print("plot skipped: matplotlib is not installed (pip install matplotlib to get variance_bandit.png)")
     print(f"measured in {seconds:.1f} s; wrote {', '.join(written)} to {args.output_dir}")
     return summary
