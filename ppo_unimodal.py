@@ -800,8 +800,8 @@ class Run:
 
 
 def start_run(args, agent, normalizer) -> tuple[Run, int, int, dict | None]:
-    """Seeds; with --resume the saved state; the run folder (a resumed run continues in its own
-    unless --run-name is given) with TensorBoard, purged of the events after the saved step."""
+    """With --resume, the saved state; the run folder (a resumed run continues in its own unless
+    --run-name is given) with TensorBoard, purged of the events after the saved step; signals."""
     checkpoint = load_checkpoint(args.resume, args) if args.resume else None
     start_iteration, global_step = restore(checkpoint, agent, normalizer) if checkpoint else (0, 0)
     if args.resume and not args.run_name:
@@ -827,10 +827,10 @@ def start_run(args, agent, normalizer) -> tuple[Run, int, int, dict | None]:
 def save_checkpoint(run: Run, agent, normalizer, algorithm_state: dict, iteration: int, global_step: int) -> str:
     """Write to a temporary file and rename it over the old one: a crash or a full disk
     mid-write never leaves a truncated checkpoint, and the previous one stays."""
-    path, state = os.path.join(run.dir, "checkpoint.pt"), {
-        "algorithm": ALGORITHM, "args": asdict(run.args), "agent": agent.state_dict(), "iteration": iteration,
-        "normalizer": normalizer.state_dict(), "algorithm_state": algorithm_state, "global_step": global_step,
-        "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state()}}  # fmt: skip
+    path = os.path.join(run.dir, "checkpoint.pt")
+    state = {"algorithm": ALGORITHM, "args": asdict(run.args), "iteration": iteration, "global_step": global_step,
+             "agent": agent.state_dict(), "normalizer": normalizer.state_dict(), "algorithm_state": algorithm_state,
+             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state()}}  # fmt: skip
     try:
         torch.save(state, f"{path}.tmp")
         os.replace(f"{path}.tmp", path)
