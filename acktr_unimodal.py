@@ -632,9 +632,9 @@ def train(args: Args) -> dict:
     obs_dim, action_dim = eval_env.observation_space.shape[0], eval_env.action_space.shape[0]
     agent = Agent(obs_dim, action_dim, args).to(device)
     normalizer = Normalizer(obs_dim, args.num_envs, args.gamma)
-    kfac = dict(damping=args.damping, stat_decay=args.stat_decay, momentum=args.momentum, eigen_every=args.eigen_every)
-    actor_kfac = KFAC([agent.actor_torso, agent.head], args.learning_rate, args.kl_clip, **kfac)
-    critic_kfac = KFAC([agent.critic], args.value_learning_rate, args.value_kl_clip, **kfac)
+    kfac_settings = {name: getattr(args, name) for name in ("damping", "stat_decay", "momentum", "eigen_every")}
+    actor_kfac = KFAC([agent.actor_torso, agent.head], args.learning_rate, args.kl_clip, **kfac_settings)
+    critic_kfac = KFAC([agent.critic], args.value_learning_rate, args.value_kl_clip, **kfac_settings)
     run, start_iteration, global_step, saved = start_run(args, agent, normalizer)
     if saved:
         actor_kfac.load_state_dict(saved["actor"])
@@ -720,6 +720,7 @@ def train(args: Args) -> dict:
     return finish_run(run, agent, normalizer, eval_env, envs, global_step, algorithm_state)
 
 
+# ======================================================================================
 # Rollouts, environments, normalization, evaluation, checkpoints. This block (down to
 # the "end of run helpers" line) is copied verbatim into every training script and kept
 # identical by tests/test_copies.py: the three algorithms share it to the letter.
@@ -988,8 +989,8 @@ class Run:
 
 
 def start_run(args, agent, normalizer) -> tuple[Run, int, int, dict | None]:
-    """Seeds; with --resume the saved state; the run folder (a resumed run continues in its own
-    unless --run-name is given) with TensorBoard, purged of the events after the saved step."""
+    """With --resume, the saved state; the run folder (a resumed run continues in its own unless
+    --run-name is given) with TensorBoard, purged of the events after the saved step; signals."""
     checkpoint = load_checkpoint(args.resume, args) if args.resume else None
     start_iteration, global_step = restore(checkpoint, agent, normalizer) if checkpoint else (0, 0)
     if args.resume and not args.run_name:
@@ -1015,10 +1016,10 @@ def start_run(args, agent, normalizer) -> tuple[Run, int, int, dict | None]:
 def save_checkpoint(run: Run, agent, normalizer, algorithm_state: dict, iteration: int, global_step: int) -> str:
     """Write to a temporary file and rename it over the old one: a crash or a full disk
     mid-write never leaves a truncated checkpoint, and the previous one stays."""
-    path, state = os.path.join(run.dir, "checkpoint.pt"), {
-        "algorithm": ALGORITHM, "args": asdict(run.args), "agent": agent.state_dict(), "iteration": iteration,
-        "normalizer": normalizer.state_dict(), "algorithm_state": algorithm_state, "global_step": global_step,
-        "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state()}}  # fmt: skip
+    path = os.path.join(run.dir, "checkpoint.pt")
+    state = {"algorithm": ALGORITHM, "args": asdict(run.args), "iteration": iteration, "global_step": global_step,
+             "agent": agent.state_dict(), "normalizer": normalizer.state_dict(), "algorithm_state": algorithm_state,
+             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state()}}  # fmt: skip
     try:
         torch.save(state, f"{path}.tmp")
         os.replace(f"{path}.tmp", path)

@@ -1,32 +1,19 @@
-"""Tests of acktr_unimodal.py: the K-FAC pieces against dense linear algebra first (fast),
-then end-to-end runs of the script (subprocess), then one learning check (slow)."""
+"""acktr_unimodal.py: the K-FAC pieces against dense linear algebra, every head on a tiny
+budget, resume, bad input, and (marked `learning`) a learning check."""
 
-from __future__ import annotations
-
+import contextlib
 import copy
-import json
-import os
-import signal
-import subprocess
-import sys
-from pathlib import Path
-from types import SimpleNamespace
+import re
 
+import numpy as np
 import pytest
 import torch
 import torch.nn as nn
+from conftest import assert_one_line_error, run_script, tensorboard_scalars, train_in_process
 
-ROOT = Path(__file__).resolve().parents[1]
-SCRIPT = ROOT / "acktr_unimodal.py"
-sys.path.insert(0, str(ROOT))
-import acktr_unimodal as acktr  # noqa: E402
+import acktr_unimodal as acktr
 
-
-def run_acktr(tmp_path: Path, *cli_args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    """Run the script in a subprocess with one torch thread, its runs under tmp_path."""
-    command = [sys.executable, str(SCRIPT), "--output-dir", str(tmp_path / "runs"), *cli_args]
-    environment = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    return subprocess.run(command, cwd=tmp_path, capture_output=True, text=True, timeout=timeout, env=environment)
+TINY = dict(env_id="Hopper-v4", num_steps=64, total_timesteps=128, final_eval_episodes=1, eval_every=0)
 
 
 def column_major_vec(matrix: torch.Tensor) -> torch.Tensor:
@@ -38,8 +25,37 @@ def random_psd(size: int, generator: torch.Generator) -> torch.Tensor:
     return root @ root.T / (size + 3)
 
 
-def small_agent_args(policy: str = "unimodal", **overrides) -> acktr.Args:
-    return acktr.Args(policy=policy, hidden_size=8, value_hidden_size=8, num_bins=5, **overrides)
+def small_agent(policy: str = "unimodal", **settings) -> acktr.Agent:
+    args = acktr.Args(policy=policy, hidden_size=8, value_hidden_size=8, num_bins=5, **settings)
+    return acktr.Agent(obs_dim=5, action_dim=2, args=args)
+
+
+def actor_and_critic(agent: acktr.Agent, **settings) -> tuple[acktr.KFAC, acktr.KFAC]:
+    return acktr.KFAC([agent.actor_torso, agent.head], **settings), acktr.KFAC([agent.critic], **settings)
+
+
+def fisher_pass(agent: acktr.Agent, obs: torch.Tensor, *optimizers: acktr.KFAC) -> None:
+    with contextlib.ExitStack() as stack:
+        for optimizer in optimizers:
+            stack.enter_context(optimizer.fisher_pass())
+        acktr.fisher_loss(agent, obs).backward()
+
+
+def same(a, b) -> bool:
+    """Exact equality of nested dicts, lists and tuples of tensors, arrays and numbers."""
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(same(a[key], b[key]) for key in a)
+    if isinstance(a, list | tuple):
+        return len(a) == len(b) and all(same(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, torch.Tensor):
+        return torch.equal(a, b)
+    return bool(np.array_equal(a, b))
+
+
+def kronecker_fisher(optimizer: acktr.KFAC, index: int, damping: float) -> torch.Tensor:
+    factor_a, factor_g = optimizer.factors[index]
+    fisher = torch.kron(factor_a, factor_g)
+    return fisher + damping * torch.eye(fisher.shape[0], dtype=fisher.dtype)
 
 
 # ----------------------------------------------------------------------------- K-FAC math
@@ -68,68 +84,60 @@ def test_kfac_step_of_one_linear_layer_equals_dense_solve():
         (0.5 * ((out - noise_target) ** 2).sum(-1)).mean().backward()
     # the factors are the batch means of a a^T (a with a ones column) and g g^T
     a = torch.cat([x, torch.ones(64, 1, dtype=torch.float64)], 1)
-    torch.testing.assert_close(optimizer.factor_a[0], a.T @ a / 64)
+    g = out.detach() - noise_target  # each sample's gradient at the layer output
+    torch.testing.assert_close(optimizer.factors[0][0], a.T @ a / 64)
+    torch.testing.assert_close(optimizer.factors[0][1], g.T @ g / 64)
     layer.zero_grad()
     (layer(x) ** 2).mean().backward()
     grad = torch.cat([layer.weight.grad, layer.bias.grad[:, None]], 1)
-    dense = torch.kron(optimizer.factor_a[0], optimizer.factor_g[0]) + 1e-2 * torch.eye(15, dtype=torch.float64)
-    expected = torch.linalg.solve(dense, column_major_vec(grad))
-    weight_direction, bias_direction = optimizer.natural_gradient()
-    direction = torch.cat([weight_direction, bias_direction[:, None]], 1)
-    torch.testing.assert_close(column_major_vec(direction), expected, rtol=1e-9, atol=1e-12)
-
+    expected = torch.linalg.solve(kronecker_fisher(optimizer, 0, 1e-2), column_major_vec(grad))
     before = torch.cat([layer.weight.detach(), layer.bias.detach()[:, None]], 1).clone()
     info = optimizer.step()
     after = torch.cat([layer.weight.detach(), layer.bias.detach()[:, None]], 1)
     assert info["nu"] == 1.0  # kl_clip is huge: no scaling; momentum 0: the step is -lr V
-    torch.testing.assert_close(after, before - 0.1 * direction, rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(column_major_vec(before - after) / 0.1, expected, rtol=1e-9, atol=1e-12)
 
 
 def test_factors_change_only_in_the_fisher_pass():
     torch.manual_seed(0)
-    agent = acktr.Agent(obs_dim=5, action_dim=2, args=small_agent_args())
-    actor = acktr.KFAC(acktr.actor_modules(agent), lr=0.1, kl_clip=1e-3, damping=1e-2)
-    critic = acktr.KFAC([agent.critic], lr=0.1, kl_clip=1e-3, damping=1e-2)
+    agent = small_agent()
+    actor, critic = actor_and_critic(agent, lr=0.1, kl_clip=1e-3, damping=1e-2)
     obs = torch.randn(32, 5)
-    with acktr.fisher_pass(actor, critic):
-        acktr.fisher_loss(agent, obs).backward()
-    snapshot = copy.deepcopy((actor.factor_a, actor.factor_g, critic.factor_a, critic.factor_g))
-    assert all(f is not None for factors in snapshot for f in factors)
+    fisher_pass(agent, obs, actor, critic)
+    snapshot = copy.deepcopy((actor.factors, critic.factors))
+    assert len(snapshot[0]) == 3 and len(snapshot[1]) == 3  # two torso layers and the head; three critic layers
     for layer in actor.layers + critic.layers:  # no hook outlives the Fisher pass
-        assert not layer._forward_pre_hooks and not layer._backward_hooks
+        assert not layer._forward_hooks and not layer._forward_pre_hooks and not layer._backward_hooks
 
     with torch.no_grad():  # a rollout forward
         agent.distribution(obs).sample()
         agent.value(obs)
-    agent.zero_grad()  # the ordinary loss backward
+    agent.zero_grad()  # the ordinary loss backward, and the steps
     dist = agent.distribution(obs)
     loss = -(torch.randn(32) * dist.log_prob(dist.sample())).mean() + (agent.value(obs) ** 2).mean()
     loss.backward()
     actor.step()
     critic.step()
-    unchanged = (actor.factor_a, actor.factor_g, critic.factor_a, critic.factor_g)
-    for old, new in zip(snapshot, unchanged, strict=True):
-        for old_factor, new_factor in zip(old, new, strict=True):
-            assert torch.equal(old_factor, new_factor)
+    assert same(snapshot, (actor.factors, critic.factors))
 
-    with acktr.fisher_pass(actor, critic):
-        acktr.fisher_loss(agent, torch.randn(32, 5)).backward()
-    for old, new in zip(snapshot, (actor.factor_a, actor.factor_g, critic.factor_a, critic.factor_g), strict=True):
-        assert all(not torch.equal(o, n) for o, n in zip(old, new, strict=True))
+    fisher_pass(agent, torch.randn(32, 5), actor, critic)
+    for old, new in zip(snapshot, (actor.factors, critic.factors), strict=True):
+        assert all(
+            not same(old_pair[i], new_pair[i]) for old_pair, new_pair in zip(old, new, strict=True) for i in (0, 1)
+        )
 
 
 @pytest.mark.parametrize("lr", [1e-3, 0.1, 10.0])
 def test_scaled_step_respects_the_trust_region(lr):
     """After scaling, 0.5 lr^2 nu^2 sum <V, dW> (the quadratic KL the K-FAC Fisher predicts
-    for the step, checked here against the dense damped Fisher) is at most kl_clip."""
+    for the step, checked here against the dense damped Fisher) is at most kl_clip / 2."""
     torch.manual_seed(1)
     kl_clip = 1e-3
-    agent = acktr.Agent(obs_dim=5, action_dim=2, args=small_agent_args("gaussian")).double()
-    optimizer = acktr.KFAC(acktr.actor_modules(agent), lr=lr, kl_clip=kl_clip, damping=1e-2, momentum=0.0)
+    agent = small_agent("gaussian").double()
+    optimizer = acktr.KFAC([agent.actor_torso, agent.head], lr=lr, kl_clip=kl_clip, damping=1e-2, momentum=0.0)
     assert [tuple(p.shape) for p in optimizer.other_params] == [(2,)]  # log_std: plain gradient
     obs = torch.randn(128, 5, dtype=torch.float64)
-    with optimizer.fisher_pass():
-        acktr.fisher_loss(agent, obs).backward()
+    fisher_pass(agent, obs, optimizer)
     agent.zero_grad()
     dist = agent.distribution(obs)
     (-(torch.randn(128, dtype=torch.float64) * dist.log_prob(dist.sample())).mean()).backward()
@@ -138,14 +146,11 @@ def test_scaled_step_respects_the_trust_region(lr):
     assert info["quadratic_kl"] <= kl_clip / 2 * (1 + 1e-9)
     assert lr**2 * info["nu"] ** 2 * info["gradient_dot"] <= kl_clip * (1 + 1e-9)
     # the same number from the actual parameter change and the dense (A kron G + damping I)
-    kl_of_step = 0.0
     deltas = [p.detach() - b for p, b in zip(optimizer.params, before, strict=True)]
+    kl_of_step = 0.5 * (deltas[-1] ** 2).sum()  # identity block of log_std
     for index in range(len(optimizer.layers)):
-        delta = torch.cat([deltas[2 * index], deltas[2 * index + 1][:, None]], 1)
-        fisher = torch.kron(optimizer.factor_a[index], optimizer.factor_g[index])
-        fisher = fisher + 1e-2 * torch.eye(fisher.shape[0], dtype=torch.float64)
-        kl_of_step += 0.5 * column_major_vec(delta) @ fisher @ column_major_vec(delta)
-    kl_of_step += 0.5 * (deltas[-1] ** 2).sum()  # identity block of log_std
+        delta = column_major_vec(torch.cat([deltas[2 * index], deltas[2 * index + 1][:, None]], 1))
+        kl_of_step += 0.5 * delta @ kronecker_fisher(optimizer, index, 1e-2) @ delta
     assert float(kl_of_step) == pytest.approx(info["quadratic_kl"], rel=1e-6)
     assert float(kl_of_step) <= kl_clip
     if lr == 10.0:
@@ -156,122 +161,148 @@ def test_trust_region_scale_and_step_size_rule():
     assert acktr.trust_region_scale(0.0, 0.1, 1e-3) == 1.0
     assert acktr.trust_region_scale(1e-6, 0.1, 1e-3) == 1.0
     assert acktr.trust_region_scale(4.0, 1.0, 1e-2) == pytest.approx(0.05)
+    assert acktr.quadratic_kl(4.0, 1.0, 0.05) == pytest.approx(1e-2 / 2)
     assert acktr.adapt_step_size(0.3, measured_kl=0.01, kl_target=0.002) == pytest.approx(0.2)
     assert acktr.adapt_step_size(0.2, measured_kl=0.0001, kl_target=0.002) == pytest.approx(0.3)
     assert acktr.adapt_step_size(0.2, measured_kl=0.002, kl_target=0.002) == 0.2
+    assert acktr.adapt_step_size(9.0, measured_kl=0.0, kl_target=0.002) == 10.0  # kept in [1e-4, 10]
 
 
 def test_kfac_state_dict_round_trip():
+    """A restored optimizer takes the very step the original takes."""
     torch.manual_seed(0)
-    agent = acktr.Agent(obs_dim=5, action_dim=2, args=small_agent_args(learn_tau=True))
-    optimizer = acktr.KFAC(acktr.actor_modules(agent), lr=0.1, kl_clip=1e-3, damping=1e-2)
+    agent = small_agent(learn_tau=True)
+    settings = dict(kl_clip=1e-3, damping=1e-2, eigen_every=2)
+    optimizer = acktr.KFAC([agent.actor_torso, agent.head], lr=0.1, **settings)
     assert [tuple(p.shape) for p in optimizer.other_params] == [(2,)]  # rho of the learned tau
-    with optimizer.fisher_pass():
-        acktr.fisher_loss(agent, torch.randn(16, 5)).backward()
-    optimizer.step()
-    restored = acktr.KFAC(acktr.actor_modules(agent), lr=1.0, kl_clip=1e-3, damping=1e-2)
+    for _ in range(2):  # the second pass updates the factors but not the eigenbases
+        fisher_pass(agent, torch.randn(16, 5), optimizer)
+        optimizer.step()
+    restored = acktr.KFAC([agent.actor_torso, agent.head], lr=1.0, **settings)
     restored.load_state_dict(copy.deepcopy(optimizer.state_dict()))
-    assert restored.lr == 0.1 and restored.fisher_passes == 1
-    for key in ("factor_a", "factor_g", "momentum_buffers"):
-        for a, b in zip(getattr(optimizer, key), getattr(restored, key), strict=True):
-            assert torch.equal(a, b)
+    assert restored.lr == 0.1 and restored.fisher_passes == 2
+    start = copy.deepcopy(agent.state_dict())
+    steps = []
+    for kfac in (optimizer, restored):
+        agent.load_state_dict(start)
+        agent.zero_grad()
+        agent.distribution(torch.ones(4, 5)).entropy().mean().backward()
+        steps.append((kfac.step(), [p.detach().clone() for p in agent.parameters()]))
+    assert steps[0][0] == steps[1][0]
+    assert all(torch.equal(x, y) for x, y in zip(steps[0][1], steps[1][1], strict=True))
 
 
 # ----------------------------------------------------------------------------- the script
 
-HEAD_CASES = [
-    ("gaussian",),
-    ("gaussian-tanh",),
-    ("beta",),
-    ("gibbs",),
-    ("ordinal",),
-    ("unimodal",),
-    ("unimodal", "--unimodal-variant", "paper"),
-    ("unimodal", "--unimodal-variant", "released"),
-    ("unimodal", "--learn-tau"),
-]
+ACKTR_TAGS = {
+    "charts/episodic_return",
+    "charts/episodic_length",
+    "charts/SPS",
+    "charts/learning_rate",
+    "losses/value_loss",
+    "losses/policy_loss",
+    "losses/entropy",
+    "losses/approx_kl",
+    "losses/explained_variance",
+    "acktr/kl",
+    "acktr/nu",
+    "acktr/quadratic_kl",
+    "acktr/value_nu",
+    "acktr/value_quadratic_kl",
+    "eval/episodic_return",
+}
+HEAD_TAGS = {
+    "gaussian": {"head/std"},
+    "gaussian-tanh": {"head/std"},
+    "beta": {"head/concentration"},
+    "gibbs": {"head/tau", "head/modal_mass", "head/end_bin_mode_share", "head/end_bin_mode_share_max"},
+    "ordinal": {"head/modal_mass", "head/end_bin_mode_share", "head/end_bin_mode_share_max"},
+    "unimodal": {"head/tau", "head/poisson_rate", "head/modal_mass", "head/end_bin_mode_share"},
+}
+HEAD_RUNS = [dict(policy=policy) for policy in HEAD_TAGS]
+HEAD_RUNS += [dict(policy="unimodal", unimodal_variant=v) for v in ("paper", "released")]
+HEAD_RUNS += [dict(policy="unimodal", learn_tau=True)]
 
 
-@pytest.mark.parametrize("case", HEAD_CASES, ids=["-".join(case).replace("--", "") for case in HEAD_CASES])
-def test_every_head_runs_a_tiny_budget(tmp_path, case):
-    policy, *extra = case
-    result = run_acktr(
-        tmp_path,
-        "--env-id", "Hopper-v4", "--policy", policy, *extra,
-        "--num-steps", "64", "--total-timesteps", "128", "--final-eval-episodes", "1", "--run-name", "tiny",
-    )  # fmt: skip
-    assert result.returncode == 0, result.stderr[-2000:]
-    run_dir = tmp_path / "runs" / "tiny"
-    summary = json.loads((run_dir / "summary.json").read_text())
+@pytest.mark.parametrize("head", HEAD_RUNS, ids=["-".join(str(v) for v in run.values()) for run in HEAD_RUNS])
+def test_every_head_runs_and_logs(tmp_path, head):
+    summary = train_in_process(acktr, tmp_path, **TINY, **head)
     assert summary["algorithm"] == "acktr" and summary["global_step"] == 128
-    assert summary["args"]["policy"] == policy
-    assert list(run_dir.glob("events.out.tfevents.*"))
-    assert "iter     2/2" in result.stdout
+    assert summary["args"]["policy"] == head["policy"]
+    scalars = tensorboard_scalars(tmp_path / "run")
+    missing = (ACKTR_TAGS | HEAD_TAGS[head["policy"]]) - set(scalars)
+    assert not missing, missing
+    assert [step for step, _ in scalars["acktr/nu"]] == [64, 128]
+    assert all(0 < nu <= 1 for tag in ("acktr/nu", "acktr/value_nu") for _, nu in scalars[tag])
 
 
-def test_resume_continues_exactly(tmp_path):
-    common = ["--env-id", "Hopper-v4", "--num-steps", "64", "--final-eval-episodes", "1", "--save-model"]
-    common += ["--save-every", "1", "--eigen-every", "1"]
-    straight = run_acktr(tmp_path, *common, "--total-timesteps", "192", "--run-name", "straight")
-    first = run_acktr(tmp_path, *common, "--total-timesteps", "64", "--run-name", "split")
-    assert straight.returncode == 0 and first.returncode == 0, straight.stderr[-2000:] + first.stderr[-2000:]
-    split_checkpoint = tmp_path / "runs" / "split" / "checkpoint.pt"
-    resumed = run_acktr(tmp_path, *common, "--total-timesteps", "192", "--resume", str(split_checkpoint))
-    assert resumed.returncode == 0, resumed.stderr[-2000:]
-    assert "resumed from" in resumed.stdout
-    a = torch.load(tmp_path / "runs" / "straight" / "checkpoint.pt", weights_only=False)
-    b = torch.load(split_checkpoint, weights_only=False)
-    assert a["iteration"] == b["iteration"] == 3
-    for key in a["agent"]:
-        assert torch.equal(a["agent"][key], b["agent"][key]), key
-    for part in ("actor", "critic"):
-        assert a["algorithm_state"][part]["lr"] == b["algorithm_state"][part]["lr"]
-        for x, y in zip(a["algorithm_state"][part]["factor_g"], b["algorithm_state"][part]["factor_g"], strict=True):
-            assert torch.equal(x, y)
+def test_resume_continues_from_the_saved_state(tmp_path, monkeypatch):
+    """A run saved at step 128 and resumed with a bigger budget starts from the saved weights,
+    normalizer, K-FAC factors and step size, and ends at its own budget."""
+    train_in_process(acktr, tmp_path, **TINY, save_model=True)
+    checkpoint_path = tmp_path / "run" / "checkpoint.pt"
+    saved = torch.load(checkpoint_path, weights_only=False)
+    assert saved["iteration"] == 2 and saved["global_step"] == 128
 
+    seen = {}  # what the resumed run holds once restored, before its first update
+    start_run, fisher_pass = acktr.start_run, acktr.KFAC.fisher_pass
 
-def test_ctrl_c_saves_a_checkpoint_that_resumes(tmp_path):
-    command = [sys.executable, str(SCRIPT), "--output-dir", str(tmp_path / "runs"), "--run-name", "stopped"]
-    command += ["--env-id", "Hopper-v4", "--num-steps", "64", "--total-timesteps", "64000"]
-    process = subprocess.Popen(command, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    for line in process.stdout:  # wait for the first finished iteration, then press Ctrl-C
-        if line.startswith("iter"):
-            process.send_signal(signal.SIGINT)
-            break
-    stdout, _ = process.communicate(timeout=120)
-    assert process.returncode == 130
-    checkpoint = tmp_path / "runs" / "stopped" / "checkpoint.pt"
-    assert checkpoint.is_file() and f"--resume {checkpoint}" in stdout
-    state = torch.load(checkpoint, weights_only=False)
-    assert state["algorithm"] == "acktr" and state["algorithm_state"]["actor"]["factor_a"][0] is not None
+    def spied_start_run(args, agent, normalizer):
+        started = start_run(args, agent, normalizer)
+        seen["agent"], seen["normalizer"] = copy.deepcopy((agent.state_dict(), normalizer.state_dict()))
+        return started
+
+    def first_fisher_pass(self):
+        seen.setdefault("kfac", []).append(copy.deepcopy(self.state_dict()))
+        return fisher_pass(self)
+
+    monkeypatch.setattr(acktr, "start_run", spied_start_run)
+    monkeypatch.setattr(acktr.KFAC, "fisher_pass", first_fisher_pass)
+    settings = TINY | dict(total_timesteps=256, save_model=True, resume=str(checkpoint_path))
+    summary = train_in_process(acktr, tmp_path, **settings)  # the same run folder: it continues in place
+
+    assert same(seen["agent"], saved["agent"]) and same(seen["normalizer"], saved["normalizer"])
+    assert same(seen["kfac"][:2], [saved["algorithm_state"]["actor"], saved["algorithm_state"]["critic"]])
+    assert saved["algorithm_state"]["actor"]["lr"] != acktr.Args.learning_rate  # the adapted step size
+    final = torch.load(checkpoint_path, weights_only=False)
+    assert final["global_step"] == summary["global_step"] == 256 and final["iteration"] == 4
+    assert final["algorithm_state"]["actor"]["fisher_passes"] == 4
+    # one curve in the run folder (two event files, in any order)
+    assert sorted(step for step, _ in tensorboard_scalars(tmp_path / "run")["acktr/nu"]) == [64, 128, 192, 256]
 
 
 @pytest.mark.parametrize(
-    "cli_args",
+    ("settings", "fragment"),
     [
-        ("--num-bins", "1"),
-        ("--kl-clip", "0"),
-        ("--damping", "-1"),
-        ("--stat-decay", "1"),
-        ("--policy", "gaussian", "--tau", "2"),
-        ("--env-id", "NoSuchEnv-v0"),
-        ("--env-id", "CartPole-v1"),
-        ("--num-steps", "64", "--total-timesteps", "10"),
-        ("--resume", "missing.pt"),
+        (dict(kl_clip=0.0), "--kl-clip must be positive"),
+        (dict(value_kl_clip=float("nan")), "--value-kl-clip must be positive"),
+        (dict(damping=-1.0), "--damping must be positive"),
+        (dict(learning_rate=0.0), "--learning-rate must be positive"),
+        (dict(value_learning_rate=-0.1), "--value-learning-rate must be positive"),
+        (dict(eigen_every=0), "--eigen-every must be positive"),
+        (dict(stat_decay=1.0), "--stat-decay must lie in [0, 1)"),
+        (dict(momentum=-0.5), "--momentum must lie in [0, 1)"),
+        (dict(value_iterations=-1), "--value-iterations must not be negative"),
+        (dict(num_bins=1), "--num-bins must be at least 2"),  # the shared checks run too
+        (dict(total_timesteps=10), "is below one rollout"),
     ],
 )
-def test_bad_input_gives_one_line_error(tmp_path, cli_args):
-    result = run_acktr(tmp_path, "--num-steps", "64", "--total-timesteps", "128", *cli_args)
-    assert result.returncode == 2
-    lines = result.stderr.strip().splitlines()
-    assert lines[-1].startswith("error: ") and sum(line.startswith("error") for line in lines) == 1, result.stderr
+def test_bad_settings_give_a_usage_error(tmp_path, settings, fragment):
+    args = acktr.Args(**(TINY | dict(output_dir=str(tmp_path)) | settings))
+    with pytest.raises(acktr.UsageError, match=re.escape(fragment)):
+        acktr.train(args)
+    assert not list(tmp_path.iterdir())  # rejected before anything was made
 
 
-def test_import_is_light_and_args_match_ppo():
+def test_the_command_line_prints_one_line_and_exits_2():
+    result = run_script("acktr_unimodal.py", "--stat-decay", "1.5", check=False)
+    assert_one_line_error(result, "--stat-decay must lie in [0, 1) (got 1.5)")
+
+
+def test_args_match_ppo():
     import ppo_unimodal as ppo
 
-    shared = SimpleNamespace(**{f: None for f in ppo.Args.__dataclass_fields__})
-    assert set(vars(shared)) - set(acktr.Args.__dataclass_fields__) <= {
+    assert set(ppo.Args.__dataclass_fields__) - set(acktr.Args.__dataclass_fields__) <= {
         "learning_rate", "anneal_lr", "num_minibatches", "update_epochs", "clip_coef", "clip_vloss",
         "vf_coef", "max_grad_norm", "target_kl",
     }  # fmt: skip
@@ -281,20 +312,9 @@ def test_import_is_light_and_args_match_ppo():
 # ----------------------------------------------------------------------------- learning
 
 
-LEARNING_SETTINGS = (
-    "--env-id", "InvertedPendulum-v4", "--seed", "1", "--total-timesteps", "100000",
-    "--num-steps", "1000", "--kl-clip", "0.02", "--eval-every", "0",
-)  # fmt: skip
-
-
 @pytest.mark.learning
 def test_unimodal_learns_inverted_pendulum(tmp_path):
-    result = run_acktr(
-        tmp_path,
-        *LEARNING_SETTINGS,
-        "--policy", "unimodal", "--run-name", "learn",
-        timeout=1200,
-    )  # fmt: skip
-    assert result.returncode == 0, result.stderr[-2000:]
-    summary = json.loads((tmp_path / "runs" / "learn" / "summary.json").read_text())
+    """A random policy scores under 10; the deterministic policy must reach 500 in 100k steps."""
+    summary = train_in_process(acktr, tmp_path, env_id="InvertedPendulum-v4", seed=1, total_timesteps=100_000,
+                               num_steps=1000, kl_clip=0.02, eval_every=0, policy="unimodal")  # fmt: skip
     assert summary["final_eval_mean"] >= 500, summary["final_eval_returns"]
