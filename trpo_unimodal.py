@@ -7,14 +7,13 @@ gains are reported with TRPO (Schulman et al. 2015). The policy heads and the ru
 ppo_unimodal.py; only the update differs. Each rollout gives ONE policy step, the same for
 every head, since only log_prob and kl_divergence of the head's distribution enter:
 
-    L(theta) = E[pi_theta(a|s) / pi_old(a|s) A]     surrogate, g = grad L at theta_old
-    KL(theta) = E_s[KL(pi_old(.|s) || pi_theta(.|s))]
-    F v = grad (grad KL . v) + damping v            the Fisher matrix is the Hessian of KL at
-                                                    theta_old; products by double backprop
-    x = F^-1 g                                      by --cg-iters conjugate gradient steps
-    step = sqrt(2 max_kl / x^T F x) x               the quadratic KL, step^T F step / 2, = max_kl
-    theta = theta_old + shrink^i step               the first i whose measured KL <= max_kl and
-                                                    whose L improves; none: theta_old, exactly
+    L(theta)  = E[pi_theta(a|s) / pi_old(a|s) A]       the surrogate; g = grad L at theta_old
+    KL(theta) = E_s[KL(pi_old(.|s) || pi_theta(.|s))]  its Hessian at theta_old is the Fisher F
+    x     = F^-1 g                    the natural gradient, by --cg-iters conjugate gradient steps
+                                      on products F v = grad (grad KL . v) + damping v
+    step  = sqrt(2 max_kl / x^T F x) x     so that the quadratic KL, step^T F step / 2, = max_kl
+    theta = theta_old + shrink^i step      the first i = 0, 1, ... whose measured KL <= max_kl and
+                                           whose L improves; if none, exactly theta_old
 
 The critic is a separate network regressed on the GAE returns with Adam.
 
@@ -675,6 +674,7 @@ def train(args: Args) -> dict:
     return finish_run(run, agent, normalizer, eval_env, envs, global_step, algorithm_state())
 
 
+# ======================================================================================
 # Rollouts, environments, normalization, evaluation, checkpoints. This block (down to
 # the "end of run helpers" line) is copied verbatim into every training script and kept
 # identical by tests/test_copies.py: the three algorithms share it to the letter.
@@ -943,8 +943,8 @@ class Run:
 
 
 def start_run(args, agent, normalizer) -> tuple[Run, int, int, dict | None]:
-    """Seeds; with --resume the saved state; the run folder (a resumed run continues in its own
-    unless --run-name is given) with TensorBoard, purged of the events after the saved step."""
+    """With --resume, the saved state; the run folder (a resumed run continues in its own unless
+    --run-name is given) with TensorBoard, purged of the events after the saved step; signals."""
     checkpoint = load_checkpoint(args.resume, args) if args.resume else None
     start_iteration, global_step = restore(checkpoint, agent, normalizer) if checkpoint else (0, 0)
     if args.resume and not args.run_name:
@@ -970,10 +970,10 @@ def start_run(args, agent, normalizer) -> tuple[Run, int, int, dict | None]:
 def save_checkpoint(run: Run, agent, normalizer, algorithm_state: dict, iteration: int, global_step: int) -> str:
     """Write to a temporary file and rename it over the old one: a crash or a full disk
     mid-write never leaves a truncated checkpoint, and the previous one stays."""
-    path, state = os.path.join(run.dir, "checkpoint.pt"), {
-        "algorithm": ALGORITHM, "args": asdict(run.args), "agent": agent.state_dict(), "iteration": iteration,
-        "normalizer": normalizer.state_dict(), "algorithm_state": algorithm_state, "global_step": global_step,
-        "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state()}}  # fmt: skip
+    path = os.path.join(run.dir, "checkpoint.pt")
+    state = {"algorithm": ALGORITHM, "args": asdict(run.args), "iteration": iteration, "global_step": global_step,
+             "agent": agent.state_dict(), "normalizer": normalizer.state_dict(), "algorithm_state": algorithm_state,
+             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state()}}  # fmt: skip
     try:
         torch.save(state, f"{path}.tmp")
         os.replace(f"{path}.tmp", path)

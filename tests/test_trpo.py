@@ -1,18 +1,18 @@
 """Tests of trpo_unimodal.py: the Fisher-vector product against explicit Fisher matrices,
-conjugate gradient, the line search, every head on a tiny budget, bad input, and learning."""
+conjugate gradient, the line search, every head on a tiny budget, resume, bad input, and
+(marked `learning`) a learning check."""
 
+import copy
 import itertools
-import json
 import math
+import re
 
 import numpy as np
 import pytest
 import torch
-from conftest import run_script, tensorboard_tags
+from conftest import assert_one_line_error, run_script, tensorboard_scalars, train_in_process
 
 import trpo_unimodal as trpo
-
-torch.set_num_threads(1)  # the machine is shared; these networks are tiny
 
 OBS_DIM, ACTION_DIM, HIDDEN, BATCH = 3, 2, 4, 5
 
@@ -300,12 +300,13 @@ def policy_names(agent: trpo.Agent) -> list[str]:
 
 
 # --------------------------------------------------------------------------------------
-# The script, end to end (tiny budgets)
+# The script, end to end (tiny budgets, in this process)
 # --------------------------------------------------------------------------------------
 
-TINY = ("--num-steps", "64", "--total-timesteps", "128", "--final-eval-episodes", "2", "--critic-minibatch-size", "32")
-EXPECTED_TAGS = {
+TINY = {"env_id": "Hopper-v4", "num_steps": 64, "final_eval_episodes": 1, "eval_every": 0}
+TRPO_TAGS = {
     "charts/episodic_return",
+    "charts/episodic_length",
     "charts/SPS",
     "losses/value_loss",
     "losses/policy_loss",
@@ -313,80 +314,137 @@ EXPECTED_TAGS = {
     "losses/explained_variance",
     "eval/episodic_return",
     "trpo/surrogate_improvement",
+    "trpo/expected_improvement",
     "trpo/kl",
     "trpo/line_search_steps",
     "trpo/line_search_failures",
     "trpo/cg_residual",
 }
-
-
-def cli_flags(extra: dict) -> list[str]:
-    flags = []
-    for key, value in extra.items():
-        flag = "--" + key.replace("_", "-")
-        flags += [flag] if value is True else [flag, str(value)]
-    return flags
+HEAD_TAGS = {
+    "gaussian": {"head/std"},
+    "gaussian-tanh": {"head/std"},
+    "beta": {"head/concentration"},
+    "gibbs": {"head/tau", "head/modal_mass", "head/end_bin_mode_share", "head/end_bin_mode_share_max"},
+    "ordinal": {"head/modal_mass", "head/end_bin_mode_share", "head/end_bin_mode_share_max"},
+    "unimodal": {"head/tau", "head/poisson_rate", "head/modal_mass", "head/end_bin_mode_share"},
+}
 
 
 @pytest.mark.parametrize("case", HEAD_CASES, ids=case_id)
-def test_every_head_runs_a_tiny_budget_on_hopper(case, tmp_path):
+def test_every_head_runs_a_tiny_budget_and_logs(case, tmp_path):
     policy, extra = case
-    run_script(
-        "trpo_unimodal.py", "--env-id", "Hopper-v4", "--policy", policy, *cli_flags(extra), *TINY,
-        "--output-dir", str(tmp_path), "--run-name", "run",
-    )  # fmt: skip
-    run_dir = tmp_path / "run"
-    summary = json.loads((run_dir / "summary.json").read_text())
+    summary = train_in_process(trpo, tmp_path, policy=policy, total_timesteps=128, **TINY, **extra)
     assert summary["algorithm"] == "trpo" and summary["global_step"] == 128
-    assert summary["args"]["policy"] == policy and len(summary["final_eval_returns"]) == 2
+    assert summary["args"]["policy"] == policy and len(summary["final_eval_returns"]) == 1
     assert np.isfinite(summary["final_eval_mean"])
-    tags = tensorboard_tags(run_dir)
-    assert EXPECTED_TAGS <= tags, EXPECTED_TAGS - tags
-    assert any(tag.startswith("head/") for tag in tags)
+    scalars = tensorboard_scalars(tmp_path / "run")
+    missing = (TRPO_TAGS | HEAD_TAGS[policy]) - scalars.keys()
+    assert not missing, missing
+    assert [step for step, _ in scalars["trpo/kl"]] == [64, 128]
+    assert all(kl <= summary["args"]["max_kl"] * (1 + 1e-6) for _, kl in scalars["trpo/kl"])
+    assert all(1 <= steps <= 10 for _, steps in scalars["trpo/line_search_steps"])
 
 
-def test_checkpoint_resume_and_evaluation(tmp_path):
-    common = ("--env-id", "Hopper-v4", "--policy", "unimodal", "--num-steps", "64", "--final-eval-episodes", "1")
-    run_script("trpo_unimodal.py", *common, "--total-timesteps", "128", "--save-model",
-               "--output-dir", str(tmp_path), "--run-name", "run")  # fmt: skip
-    checkpoint_path = tmp_path / "run" / "checkpoint.pt"
-    checkpoint = torch.load(checkpoint_path, weights_only=False)
-    assert checkpoint["algorithm"] == "trpo" and checkpoint["iteration"] == 2
-    resumed = run_script(
-        "trpo_unimodal.py", *common, "--total-timesteps", "192", "--save-model", "--resume", str(checkpoint_path)
-    )
-    assert "resumed from" in resumed.stdout
-    assert json.loads((tmp_path / "run" / "summary.json").read_text())["global_step"] == 192
-    evaluated = run_script("trpo_unimodal.py", "--eval-checkpoint", str(checkpoint_path), "--final-eval-episodes", "1")
-    assert "Hopper-v4 unimodal after 192 steps" in evaluated.stdout
+def normalizer_arrays(state: dict) -> list[np.ndarray]:
+    return [np.asarray(state[part][key]) for part in ("obs", "return") for key in ("mean", "var", "count")]
+
+
+def test_resume_continues_from_the_checkpoint(tmp_path, monkeypatch, capsys):
+    """A resumed run starts from the saved weights, normalizer, critic optimizer and line-search
+    counter at the saved step, reaches its own budget and saves that step."""
+    settings = {**TINY, "policy": "unimodal", "save_model": True}
+    first = train_in_process(trpo, tmp_path, total_timesteps=128, **settings)
+    path = tmp_path / "run" / "checkpoint.pt"
+    saved = torch.load(path, weights_only=False)
+    assert saved["algorithm"] == "trpo" and saved["iteration"] == 2 and saved["global_step"] == first["global_step"]
+    saved["algorithm_state"]["line_search_failures"] = 7  # a count only a restored state carries on
+    torch.save(saved, path)
+
+    seen = {}
+    start_run = trpo.start_run
+
+    def spy(args, agent, normalizer):
+        result = start_run(args, agent, normalizer)
+        seen.update(agent=snapshot(agent), normalizer=copy.deepcopy(normalizer.state_dict()), start=result[1:3])
+        return result
+
+    monkeypatch.setattr(trpo, "start_run", spy)
+    resumed = train_in_process(trpo, tmp_path, total_timesteps=256, resume=str(path), **settings)
+    assert "resumed from" in capsys.readouterr().out
+    assert seen["start"] == (2, 128)
+    assert all(torch.equal(seen["agent"][name], value) for name, value in saved["agent"].items())
+    for now, then in zip(normalizer_arrays(seen["normalizer"]), normalizer_arrays(saved["normalizer"]), strict=True):
+        np.testing.assert_array_equal(now, then)
+
+    final = torch.load(path, weights_only=False)
+    assert final["global_step"] == resumed["global_step"] == 256 and final["iteration"] == 4
+    assert final["algorithm_state"]["line_search_failures"] >= 7
+    # Adam counts its steps: two more iterations of the same number of critic updates
+    steps = [state["step"].item() for state in final["algorithm_state"]["critic_optimizer"]["state"].values()]
+    saved_steps = [state["step"].item() for state in saved["algorithm_state"]["critic_optimizer"]["state"].values()]
+    assert steps == [2 * step for step in saved_steps] and saved_steps[0] > 0
+    assert [step for step, _ in tensorboard_scalars(tmp_path / "run")["trpo/kl"]] == [64, 128, 192, 256]
+
+    trpo.evaluate_checkpoint(trpo.Args(eval_checkpoint=str(path), final_eval_episodes=1))
+    assert "Hopper-v4 unimodal after 256 steps" in capsys.readouterr().out
+    with pytest.raises(trpo.UsageError, match="is not beyond the checkpoint's step 256"):
+        trpo.train(trpo.Args(**settings, total_timesteps=256, resume=str(path)))
+
+
+def check_one_line(error: pytest.ExceptionInfo) -> None:
+    assert "\n" not in str(error.value)
 
 
 @pytest.mark.parametrize(
-    "flags, message",
+    ("settings", "message"),
     [
-        (("--max-kl", "0"), "--max-kl must be positive"),
-        (("--line-search-shrink", "1.5"), "--line-search-shrink"),
-        (("--cg-iters", "0"), "--cg-iters"),
-        (("--critic-minibatch-size", "100000"), "--critic-minibatch-size"),
-        (("--total-timesteps", "10"), "below one rollout"),
-        (("--policy", "gaussian", "--tau", "2"), "--tau applies"),
-        (("--env-id", "NoSuchEnv-v0"), "cannot make environment"),
-        (("--env-id", "CartPole-v1"), "Discrete action space"),
-        (("--eval-checkpoint", "missing.pt"), "does not exist"),
+        ({"max_kl": 0.0}, "--max-kl must be positive"),
+        ({"max_kl": float("nan")}, "--max-kl must be positive"),
+        ({"cg_iters": 0}, "--cg-iters must be positive"),
+        ({"cg_damping": -0.1}, "--cg-damping must not be negative"),
+        ({"line_search_shrink": 1.0}, "--line-search-shrink must lie strictly between 0 and 1"),
+        ({"line_search_shrink": 0.0}, "--line-search-shrink must lie strictly between 0 and 1"),
+        ({"line_search_max_steps": 0}, "--line-search-max-steps must be positive"),
+        ({"critic_learning_rate": -1e-3}, "--critic-learning-rate must be positive"),
+        ({"critic_epochs": 0}, "--critic-epochs must be positive"),
+        ({"critic_minibatch_size": 0}, "--critic-minibatch-size must lie between 1 and the rollout of 2048 steps"),
+        ({"critic_minibatch_size": 4096}, "--critic-minibatch-size must lie between 1 and the rollout of 2048"),
+        ({"num_steps": 64, "critic_minibatch_size": 65}, "--critic-minibatch-size must lie between 1 and the rollout of 64"),
+        ({"total_timesteps": 10}, "is below one rollout"),
+        ({"policy": "gaussian", "tau": 2.0}, "--tau applies to the gibbs and unimodal heads"),
+    ],
+)  # fmt: skip
+def test_bad_trpo_settings_are_refused(settings, message):
+    with pytest.raises(trpo.UsageError, match=re.escape(message)) as error:
+        trpo.check_args(trpo.Args(**settings))
+    check_one_line(error)
+
+
+@pytest.mark.parametrize(
+    ("settings", "message"),
+    [
+        ({"env_id": "NoSuchEnv-v0"}, "cannot make environment 'NoSuchEnv-v0'"),
+        ({"env_id": "CartPole-v1"}, "the heads need a bounded Box"),
+        ({"resume": "missing.pt"}, "cannot read checkpoint 'missing.pt'"),
     ],
 )
-def test_bad_input_gives_one_line_error(flags, message, tmp_path):
-    result = run_script("trpo_unimodal.py", *flags, "--output-dir", str(tmp_path), check=False, timeout=120)
-    assert result.returncode == 2
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], result.stderr
+def test_bad_input_stops_train_before_it_runs(settings, message, tmp_path):
+    with pytest.raises(trpo.UsageError, match=re.escape(message)) as error:
+        trpo.train(trpo.Args(output_dir=str(tmp_path), **settings))
+    check_one_line(error)
+    assert not any(tmp_path.iterdir())  # no run folder was made
+
+
+def test_cli_prints_one_line_and_exits_2(tmp_path):
+    result = run_script("trpo_unimodal.py", "--max-kl", "0", "--output-dir", str(tmp_path), check=False, timeout=120)
+    assert_one_line_error(result, "--max-kl must be positive (got 0.0)")
 
 
 def test_ppo_checkpoint_is_refused(tmp_path):
     path = tmp_path / "ppo.pt"
     torch.save({"algorithm": "ppo", "args": {}}, path)
-    result = run_script("trpo_unimodal.py", "--eval-checkpoint", str(path), check=False, timeout=120)
-    assert result.returncode == 2 and "not a checkpoint of trpo_unimodal.py" in result.stderr
+    with pytest.raises(trpo.UsageError, match=re.escape("is not a checkpoint of trpo_unimodal.py")):
+        trpo.load_checkpoint(str(path))
 
 
 # --------------------------------------------------------------------------------------
@@ -397,15 +455,11 @@ def test_ppo_checkpoint_is_refused(tmp_path):
 # the policy steps in the same budget. With 2048 the unimodal head's deterministic evaluation
 # still swung between about 100 and 1000 late in the run; with 1024 both heads hold 1000
 # from about 40k steps on (seed 1).
-LEARNING = ("--env-id", "InvertedPendulum-v4", "--total-timesteps", "100000", "--num-steps", "1024", "--seed", "1")
+LEARNING = {"env_id": "InvertedPendulum-v4", "total_timesteps": 100_000, "num_steps": 1024, "seed": 1, "eval_every": 0}
 
 
 @pytest.mark.learning
 @pytest.mark.parametrize("policy", ["unimodal", "gaussian"])
 def test_inverted_pendulum_is_learned_within_100k_steps(policy, tmp_path):
-    run_script(
-        "trpo_unimodal.py", "--policy", policy, *LEARNING, "--eval-every", "0",
-        "--output-dir", str(tmp_path), "--run-name", "run", timeout=1200,
-    )  # fmt: skip
-    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    summary = train_in_process(trpo, tmp_path, policy=policy, **LEARNING)
     assert summary["final_eval_mean"] >= 500, summary["final_eval_returns"]
