@@ -538,7 +538,7 @@ def train(args: Args) -> dict:
 # ======================================================================================
 
 
-class NonFiniteError(Exception):
+class RunError(Exception):
     """A loss or gradient became NaN or infinite, or a checkpoint could not be written: the
     run stops with status 1 and keeps its last good checkpoint."""
 
@@ -546,7 +546,7 @@ class NonFiniteError(Exception):
 def check_finite(iteration: int, **quantities: torch.Tensor) -> None:
     for name, value in quantities.items():
         if not torch.isfinite(value).all():
-            raise NonFiniteError(f"non-finite {name.replace('_', ' ')} at iteration {iteration}")
+            raise RunError(f"non-finite {name.replace('_', ' ')} at iteration {iteration}")
 
 
 def check_run_args(args) -> None:
@@ -837,7 +837,7 @@ def save_checkpoint(run: Run, agent, normalizer, algorithm_state: dict, iteratio
     except (OSError, RuntimeError) as error:  # torch reports a full disk as a RuntimeError
         if os.path.exists(f"{path}.tmp"):
             os.remove(f"{path}.tmp")
-        raise NonFiniteError(f"cannot write checkpoint {path}: {str(error).splitlines()[0]}") from None
+        raise RunError(f"cannot write checkpoint {path}: {str(error).splitlines()[0]}") from None
     return path
 
 
@@ -857,7 +857,8 @@ def end_iteration(run: Run, agent, normalizer, eval_env, batch: Batch, episodes,
         scalars |= {
             f"head/{name}": value for name, value in agent.head.diagnostics(agent.actor_torso(batch.obs)).items()
         }
-    scalars["losses/explained_variance"] = 1 - float((batch.returns - batch.values).var() / batch.returns.var())
+    return_variance = batch.returns.var().item()  # 0 when every return is equal: nothing to explain
+    scalars["losses/explained_variance"] = 1 - (batch.returns - batch.values).var().item() / return_variance if return_variance > 0 else float("nan")  # fmt: skip
     for name, value in (scalars | {"charts/SPS": steps_per_second}).items():
         writer.add_scalar(name, value, global_step)
     for episode_return, episode_length in episodes:
@@ -916,7 +917,10 @@ def finish_run(run: Run, agent, normalizer, eval_env, envs, global_step: int, al
 def evaluate_checkpoint(args) -> None:
     """--eval-checkpoint: rebuild the agent with the checkpoint's own settings and evaluate it."""
     checkpoint = load_checkpoint(args.eval_checkpoint)
-    saved = Args(**checkpoint["args"])
+    try:
+        saved = Args(**checkpoint["args"])
+    except TypeError as error:  # saved by a version of this script with other settings
+        raise UsageError(f"checkpoint {args.eval_checkpoint!r} does not fit this script: {error}") from None
     env = make_env(saved.env_id)
     agent = Agent(env.observation_space.shape[0], env.action_space.shape[0], saved)
     normalizer = Normalizer(env.observation_space.shape[0], saved.num_envs, saved.gamma)
@@ -938,7 +942,7 @@ def main(train) -> None:
     except UsageError as error:
         print(f"error: {error}", file=sys.stderr)
         sys.exit(2)
-    except NonFiniteError as error:
+    except RunError as error:
         print(f"error: {error}; stopped, any earlier checkpoint is kept", file=sys.stderr)
         sys.exit(1)
     except KeyboardInterrupt:

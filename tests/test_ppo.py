@@ -174,7 +174,7 @@ def test_a_failed_save_keeps_the_previous_checkpoint(tmp_path, monkeypatch):
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(ppo.torch, "save", full_disk)
-    with pytest.raises(ppo.NonFiniteError, match="cannot write checkpoint .*No space left on device"):
+    with pytest.raises(ppo.RunError, match="cannot write checkpoint .*No space left on device"):
         train_in_process(ppo, tmp_path, resume=str(checkpoint), **TINY | dict(total_timesteps=256))
     assert checkpoint.read_bytes() == before and not (tmp_path / "run" / "checkpoint.pt.tmp").exists()
 
