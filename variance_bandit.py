@@ -1,32 +1,20 @@
 """Policy-gradient variance of the discretized heads on a one-step bandit, computed exactly.
 
-The seed paper ("Discretizing Continuous Action Space with Unimodal Probability
-Distributions for On-Policy RL", section Variance Analysis, eqs. 13-16) argues that on a
-one-step bandit with one action dimension in [-1, 1], a constant reward r(a) = R and a
-freshly initialized network, the score-function estimator g = r(a_j) grad log p(j),
-j ~ p, has a lower variance for the unimodal (Poisson) head, which has one output unit per
-dimension, than for the ordinal head, which has K, and that larger K hurts the ordinal
-head. This script measures that claim instead of restating it. For every head and K it
-enumerates the K actions and computes the variance exactly (no sampling, no p(j) ~ 1/K
-approximation), over many seeded initializations, with a Monte-Carlo estimate beside it as
-a check. Beyond the paper's assumptions it also measures (a) a non-constant reward with a
-baseline, where the signal-to-noise ratio |E g|^2 / tr Var g says more than the variance,
-(b) the same after the policy has been trained on that bandit and has sharpened, and
-(c) the gaussian head over a range of sigma, whose variance grows as sigma shrinks.
+The seed paper ("Discretizing Continuous Action Space with Unimodal Probability Distributions for On-Policy
+RL", section Variance Analysis, eqs. 13-16) argues that on a one-step bandit (one action dimension in [-1, 1],
+a constant reward r(a) = R, a freshly initialized network) the estimator g = r(a_j) grad log p(j), j ~ p, has
+a lower variance for the unimodal (Poisson) head, with one output unit per dimension, than for the ordinal
+head, with K, and that larger K hurts the ordinal head. This script measures that: for every head and K it
+enumerates the K actions and computes tr Var g exactly (no sampling, no p(j) ~ 1/K approximation) over many
+seeded initializations of the training scripts' own networks (the policy-heads block below is a verbatim
+copy), with a Monte-Carlo check. Beyond the paper: a non-constant reward with a baseline and its
+signal-to-noise ratio |E g|^2 / tr Var g, the same after training on the bandit, and the gaussian head over a
+range of sigma. It prints Markdown tables and writes every figure to results.csv and results.json, and a
+plot to variance_bandit.png (if matplotlib is installed).
 
-The networks are the training scripts' own: the policy-heads block below is a verbatim copy
-(tests/test_copies.py keeps it identical), and each actor is built as theirs is, so that a
-seed gives the same initialization. Outputs in --output-dir: the tables (on the console, and
-as Markdown in tables.md), results.csv and results.json (every figure, with the values per
-initialization), monte_carlo_checks.csv, and variance_bandit.png when matplotlib is installed.
-
-Usage:
-    python variance_bandit.py                # the default study (a few minutes on 2 CPU cores)
-    python variance_bandit.py --quick        # a smoke run, seconds
-    python variance_bandit.py --heads ordinal unimodal-poisson --num-bins 11 51 --num-inits 400
+Usage: python variance_bandit.py [--quick]    (a few minutes on 2 CPU cores; --quick: seconds)
 """
 
-import csv
 import dataclasses
 import json
 import math
@@ -34,9 +22,8 @@ import os
 import sys
 import time
 from collections import OrderedDict
-from dataclasses import dataclass
 from types import SimpleNamespace
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 import torch
@@ -45,15 +32,12 @@ import torch.nn.functional as F
 import tyro
 from torch.distributions import Beta, Categorical, Distribution, Independent, Normal
 
-# unimodal-<variant> is --policy unimodal --unimodal-variant <variant> in the training scripts
-HEAD_LABELS = ("gibbs", "ordinal", "unimodal-poisson", "unimodal-paper", "unimodal-released")
 HeadLabel = Literal["gibbs", "ordinal", "unimodal-poisson", "unimodal-paper", "unimodal-released"]
 
 
-@dataclass
+@dataclasses.dataclass
 class Args:
-    # --- the bandit (the paper's setting) ---
-    heads: tuple[HeadLabel, ...] = HEAD_LABELS
+    heads: tuple[HeadLabel, ...] = get_args(HeadLabel)
     """discrete heads to measure (unimodal-<variant>: --policy unimodal --unimodal-variant <variant>)"""
     num_bins: tuple[int, ...] = (3, 5, 7, 9, 11, 15, 21, 31, 41, 51)
     """values of K, the number of bins of the one action dimension"""
@@ -72,40 +56,45 @@ class Args:
     constant_reward: float = 1.0
     """R of the paper's setting r(a) = R (the variance scales with R^2)"""
     reward_peak: float = 0.4
-    """peak of the non-constant reward r(a) = 1 - (a - peak)^2, off-centre; 0.4 is a bin for
-    K = 11, 21, 31, 41, 51 and never midway between two bins of the default K (no tied optimum)"""
-    # --- beyond the paper: training on the bandit ---
+    """peak of the reward r(a) = 1 - (a - peak)^2; 0.4 is a bin of K = 11, 21, ..., 51, never midway between two"""
     train_steps: tuple[int, ...] = (30, 100)
-    """measure again after this many steps of exact expected-gradient Adam on the non-constant reward"""
+    """beyond the paper: measure again after this many steps of exact expected-gradient Adam on that reward"""
     learning_rate: float = 1e-3
     """Adam learning rate of that training (with exact gradients, 100 steps sharpen gibbs and ordinal)"""
-    # --- Monte-Carlo check of the exact variance ---
     mc_inits: int = 2
-    """initializations (the first ones) that also get a Monte-Carlo estimate, per head and K"""
+    """initializations (the first ones) whose exact variance is checked by Monte Carlo, per head and K"""
     mc_samples: int = 20_000
-    """sampled actions per Monte-Carlo estimate of a discrete head"""
-    # --- beyond the paper: the gaussian reference ---
+    """sampled actions per Monte-Carlo estimate"""
     sigmas: tuple[float, ...] = (1.0, 0.5, 0.2, 0.1, 0.05, 0.02, 0.01)
-    """standard deviations of the gaussian head (its log-std parameter is set to log sigma)"""
+    """beyond the paper: standard deviations of the gaussian head (its log-std is set to log sigma)"""
     quadrature_points: int = 321
     """trapezoid nodes on mean +- 8 sigma for the gaussian's expectations"""
-    gaussian_mc_samples: int = 20_000
-    """sampled actions per Monte-Carlo check of the gaussian"""
     gaussian_mc_batch_size: int = 100
     """the gaussian's check differentiates minibatch means of this many samples (one backward pass each)"""
-    # --- run ---
     quick: bool = False
-    """smoke run, seconds: 8 initializations, K in (3, 11, 51), 30 training steps, 3 sigmas, smaller checks"""
+    """smoke run, seconds: 8 initializations, K in (3, 11, 51), 30 training steps, 3 sigmas, smaller MC checks"""
     output_dir: str = "runs/variance_bandit"
-    """folder for the tables, results and plot (an earlier run's files there are overwritten)"""
-    torch_threads: int = 1
-    """torch CPU threads; one is fastest for these small networks"""
-    plot: bool = True
-    """write variance_bandit.png (needs matplotlib, which is optional)"""
+    """folder for the results and plot (an earlier run's files there are overwritten)"""
+
+    def __post_init__(self) -> None:  # bad input: main prints the one-line message and exits with status 2
+        taus = [tau for tau in (self.unimodal_tau, self.gibbs_tau) if tau is not None]
+        problems = [
+            (min(self.num_bins, default=0) < 2, f"--num-bins needs values of at least 2 (got {self.num_bins})"),
+            (self.num_inits < 2, f"--num-inits must be at least 2 for a spread (got {self.num_inits})"),
+            (not 0 <= self.mc_inits <= self.num_inits, f"--mc-inits must be in [0, --num-inits] (got {self.mc_inits})"),
+            (not 1 <= 2 * self.gaussian_mc_batch_size <= self.mc_samples, "--mc-samples must hold 2 gaussian batches"),
+            (min(self.train_steps, default=1) < 1, f"--train-steps must be positive (got {self.train_steps})"),
+            (not self.learning_rate > 0, f"--learning-rate must be positive (got {self.learning_rate})"),
+            (not all(sigma > 0 for sigma in self.sigmas), f"--sigmas must be positive (got {self.sigmas})"),
+            (self.quadrature_points < 3, f"--quadrature-points must be at least 3 (got {self.quadrature_points})"),
+            (min(self.obs_dim, self.hidden_size) < 1, "--obs-dim and --hidden-size must be positive"),
+            (not all(tau > 0 for tau in taus), f"--unimodal-tau and --gibbs-tau must be positive (got {taus})"),
+        ]
+        if messages := [message for bad, message in problems if bad]:
+            raise UsageError(messages[0])
 
 
-QUICK_SETTINGS = dict(num_inits=8, num_bins=(3, 11, 51), train_steps=(30,), sigmas=(1.0, 0.1, 0.01))
-QUICK_SETTINGS |= dict(mc_inits=1, mc_samples=4000, gaussian_mc_samples=4000)  # the smaller Monte-Carlo checks
+QUICK = dict(num_inits=8, num_bins=(3, 11, 51), train_steps=(30,), sigmas=(1.0, 0.1, 0.01), mc_inits=1, mc_samples=4000)
 
 
 # ======================================================================================
@@ -412,29 +401,20 @@ class Agent(nn.Module):
 # ============================== end of policy heads ===================================
 
 
-# ======================================================================================
-# The bandit: one fixed state, one action dimension. A discrete head's actions are its K
-# bins, enumerated with their probabilities; the gaussian's are quadrature nodes.
-# ======================================================================================
-
 PARAMETER_GROUPS = ("output", "torso")  # the head's Linear (and log-std), and the torso
 
 
 def make_actors(label: str, num_bins: int | None, args: Args, log_std: float | None = None) -> tuple[list, dict]:
-    """One actor per seed, built as the training scripts build theirs (torch.manual_seed, then
-    Agent.actor_torso's torso, then make_head: the same initialization), in float64 so that
-    the exact moments are exact to ~1e-16; actor(state) is the head's Distribution. Also their
-    parameters stacked along a leading initialization axis, for torch.func.vmap."""
+    """One actor per seed, built as the training scripts build theirs (torch.manual_seed, Agent.actor_torso's torso,
+    make_head), in float64 so that the exact moments are exact to ~1e-16; and their parameters, stacked."""
     policy, _, variant = label.partition("-")
-    tau = {"unimodal": args.unimodal_tau, "gibbs": args.gibbs_tau}.get(policy)
-    fields = SimpleNamespace(policy=policy, num_bins=num_bins, tau=tau, learn_tau=False, tau_min=1.5, tau_max=3.0,
-                             unimodal_variant=variant or "poisson")  # fmt: skip
-    check_policy_args(fields)
-    hidden, actors = args.hidden_size, []
+    fields = SimpleNamespace(policy=policy, num_bins=num_bins, tau={"unimodal": args.unimodal_tau, "gibbs": args.gibbs_tau}.get(policy),
+                             learn_tau=False, tau_min=1.5, tau_max=3.0, unimodal_variant=variant or "poisson")  # fmt: skip
+    obs_dim, hidden, actors = args.obs_dim, args.hidden_size, []
     for seed in range(args.seed, args.seed + args.num_inits):
         torch.manual_seed(seed)
         torso = nn.Sequential(
-            layer_init(nn.Linear(args.obs_dim, hidden)), nn.Tanh(), layer_init(nn.Linear(hidden, hidden)), nn.Tanh()
+            layer_init(nn.Linear(obs_dim, hidden)), nn.Tanh(), layer_init(nn.Linear(hidden, hidden)), nn.Tanh()
         )
         actors.append(nn.Sequential(OrderedDict(torso=torso, head=make_head(fields, hidden, 1))).double())
         if log_std is not None:
@@ -442,39 +422,32 @@ def make_actors(label: str, num_bins: int | None, args: Args, log_std: float | N
     return actors, {name: value.detach() for name, value in torch.func.stack_module_state(actors)[0].items()}
 
 
-def log_pi(actor: nn.Module, params: dict, state: torch.Tensor, samples: torch.Tensor | None = None) -> torch.Tensor:
-    """log pi of samples (n, 1, 1) of the head's distribution as (n,), under params; with None,
-    log p_j of every bin j of a discrete head: the Categorical's normalized logits, the same
-    numbers as log_prob of each bin without its (K, K) broadcast."""
+def log_pi(actor: nn.Module, params: dict, state: torch.Tensor, samples: torch.Tensor | None) -> torch.Tensor:
+    """log pi(samples (n, 1, 1)) as (n,) under params; for None, log p_j of each bin of a discrete head."""
     distribution = torch.func.functional_call(actor, params, (state,))
     return distribution.base_dist.logits.flatten() if samples is None else distribution.log_prob(samples).squeeze(-1)
 
 
 def score_grams(actor, params, state, samples=None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """For each initialization i (leading axis of params and of samples, (N, n, 1, 1); None:
-    every bin of a discrete head): log pi(sample_k) for every k, and per parameter group the
-    Gram matrix S S^T of the scores S[k] = grad log pi(sample_k), all that the exact moments
-    need (see estimator_moments). Computed without forming S (n x 18k numbers per
-    initialization): a Linear layer y = W x + b has grad_W log pi_k = delta_k x^T and
-    grad_b log pi_k = delta_k, delta_k = d log pi_k / dy, so over its parameters
-    <grad log pi_j, grad log pi_k> = (delta_j . delta_k) (|x|^2 + 1). The deltas are the
-    Jacobian with respect to the biases; the inputs x are the state, the first hidden layer
-    and the torso's features (every head applies its one Linear to them). A parameter outside
-    a Linear (the gaussian's log-std) is differentiated directly."""
+    """Per initialization (leading axis of params, and of samples (N, n, 1, 1); None: every bin of
+    a discrete head), log pi(sample_k) and per parameter group the Gram matrix S S^T of the scores
+    S[k] = grad log pi(sample_k), without forming S (n x 18k numbers): a Linear y = W x + b has
+    grad_W log pi_k = delta_k x^T and grad_b log pi_k = delta_k, so over its parameters
+    <grad log pi_j, grad log pi_k> = (delta_j . delta_k) (|x|^2 + 1). The deltas are the Jacobian
+    with respect to the biases; x is the state, the first hidden layer or the torso's features
+    (each head applies its one Linear to them); the gaussian's log-std is differentiated directly."""
 
     def one_initialization(theta, points):
         others = {name: value for name, value in theta.items() if not name.endswith(".weight")}
         jacobians = torch.func.jacrev(lambda others: log_pi(actor, theta | others, state, points))(others)
         hidden = torch.tanh(F.linear(state, theta["torso.0.weight"], theta["torso.0.bias"]))
         features = torch.tanh(F.linear(hidden, theta["torso.2.weight"], theta["torso.2.bias"]))
-        inputs = {"torso.0.bias": state, "torso.2.bias": hidden} | {
-            n: features for n in others if n.startswith("head.")
-        }
         grams = dict.fromkeys(PARAMETER_GROUPS, 0.0)
         for name, jacobian in jacobians.items():  # (n, size); for a bias, the deltas
             gram = jacobian @ jacobian.T
             if name.endswith(".bias"):
-                gram = gram * ((inputs[name] ** 2).sum() + 1.0)
+                layer_input = {"torso.0.bias": state, "torso.2.bias": hidden}.get(name, features)
+                gram = gram * ((layer_input**2).sum() + 1.0)
             grams["output" if name.startswith("head.") else "torso"] += gram
         return log_pi(actor, theta, state, points), grams
 
@@ -491,9 +464,8 @@ def estimator_moments(weights: torch.Tensor, rewards: torch.Tensor, grams: dict)
     p(j) ~ 1/K approximation and without assuming E g = 0, summed over the parameters."""
     weighted, moments = weights * rewards, {}
     for group in PARAMETER_GROUPS:
-        gram = grams[group]
-        second_moment = (weighted * rewards * gram.diagonal(dim1=-2, dim2=-1)).sum(-1)
-        mean_square = torch.einsum("nj,njk,nk->n", weighted, gram, weighted)
+        second_moment = (weighted * rewards * grams[group].diagonal(dim1=-2, dim2=-1)).sum(-1)
+        mean_square = torch.einsum("nj,njk,nk->n", weighted, grams[group], weighted)
         moments[f"mean_sq_{group}"], moments[f"tr_var_{group}"] = mean_square, second_moment - mean_square
     moments["mean_sq"] = sum(moments[f"mean_sq_{group}"] for group in PARAMETER_GROUPS)
     moments["tr_var"] = sum(moments[f"tr_var_{group}"] for group in PARAMETER_GROUPS)
@@ -501,41 +473,33 @@ def estimator_moments(weights: torch.Tensor, rewards: torch.Tensor, grams: dict)
     return moments
 
 
-def quadratic_reward(actions: torch.Tensor, peak: float) -> torch.Tensor:
-    """r(a) = 1 - (a - peak)^2 on the executed action a in [-1, 1]: maximal off-centre."""
-    return 1.0 - (actions - peak) ** 2
-
-
-def monte_carlo(actor, state, reward_of_action, baseline, seed, num_samples, batch_size=1, actions=None):
-    """tr Var g estimated the way a training step meets g, independently of the enumeration:
-    actions sampled by the head's own dist.sample(), g = (r(a) - b) grad log pi(a) by ordinary
-    backward passes. A discrete head (actions: its bins') needs one per distinct bin drawn. The
-    gaussian's single estimates are heavy-tailed: it differentiates minibatch means G_m of
-    batch_size samples, one pass each as in a training step, Var G = Var g / batch_size; they
-    are close to normal, so their standard error is well calibrated. Returns the unbiased
-    sum |g - mean g|^2 / (n - 1) and its standard error, sd(|g - mean g|^2) / sqrt(n)."""
+def monte_carlo(actor, state, coefficient, seed, num_samples, batch_size=1, actions=None) -> tuple[float, float]:
+    """tr Var g estimated as a training step meets g, independently of the enumeration: actions from
+    the head's own dist.sample(), g = coefficient(a) grad log pi(a) (coefficient: r(a) - b) by
+    ordinary backward passes; for the gaussian, whose single estimates are heavy-tailed, of
+    minibatch means G_m (Var G = Var g / batch_size, near normal: a well calibrated standard error).
+    Returns sum |g - mean g|^2 / (n - 1) and its standard error sd(|g - mean g|^2) / sqrt(n)."""
     torch.manual_seed(seed)
     parameters = list(actor.parameters())
 
-    def gradient(output):
-        return torch.cat([part.flatten() for part in torch.autograd.grad(output, parameters)])
+    def gradient(output):  # by one ordinary backward pass
+        return nn.utils.parameters_to_vector(torch.autograd.grad(output, parameters))
 
-    if actions is not None:
+    if actions is not None:  # a discrete head (actions: its bins'): a bin drawn twice has the same gradient
         with torch.no_grad():
-            samples = actor(state).sample((num_samples,)).flatten()
-        distinct, counts = torch.unique(samples, return_counts=True)
-        if len(distinct) == 1:  # every sample in one bin: no spread seen (rounding would leave ~1e-44)
+            bins, counts = torch.unique(actor(state).sample((num_samples,)), return_counts=True)
+        if len(bins) == 1:  # every sample in one bin: no spread seen (rounding would leave ~1e-44)
             return 0.0, 0.0
-        scores = torch.stack([gradient(actor(state).log_prob(bin_index.view(1, 1, 1)).sum()) for bin_index in distinct])
-        estimates, counts = (reward_of_action(actions[distinct]) - baseline)[:, None] * scores, counts.double()
+        rows = [coefficient(actions[b]) * gradient(actor(state).log_prob(b.view(1, 1, 1)).sum()) for b in bins]
     else:
         rows = []
         for _ in range(num_samples // batch_size):
             with torch.no_grad():
                 samples = actor(state).sample((batch_size,))  # (batch, 1, 1), raw: trained on unclipped
-            coefficients = reward_of_action(samples.flatten().clamp(-1.0, 1.0)) - baseline  # the env sees it clipped
+            coefficients = coefficient(samples.flatten().clamp(-1.0, 1.0))  # the environment sees it clipped
             rows.append(gradient((coefficients * actor(state).log_prob(samples).squeeze(-1)).mean()))
-        estimates, counts = torch.stack(rows), torch.ones(len(rows), dtype=torch.float64)
+        counts = torch.ones(len(rows))
+    estimates, counts = torch.stack(rows), counts.double()
     n = counts.sum()
     deviations = ((estimates - (counts[:, None] * estimates).sum(0) / n) ** 2).sum(1)
     variance = (counts * deviations).sum() / (n - 1)
@@ -545,11 +509,9 @@ def monte_carlo(actor, state, reward_of_action, baseline, seed, num_samples, bat
 
 def study(label: str, args: Args, state: torch.Tensor, num_bins: int | None, sigma: float | None) -> tuple[dict, list]:
     """Every measurement of one head, {setting: {quantity: (N,) tensor}}, and the Monte-Carlo
-    checks: a discrete head at K = num_bins, or the gaussian with its log-std set to log sigma.
-    The gaussian has no finite enumeration: its expectations are taken by trapezoid quadrature
-    on quadrature_points nodes over mean +- 8 sigma (spectrally accurate for these smooth
-    Gaussian-weighted integrands; the clip of the action to [-1, 1] in the reward adds a kink,
-    an O(h^2) error)."""
+    checks: a discrete head at K = num_bins, or the gaussian with its log-std set to log sigma,
+    whose expectations are taken by trapezoid quadrature on mean +- 8 sigma (spectrally accurate
+    for these smooth Gaussian-weighted integrands; the clip of the action adds a kink, O(h^2))."""
     discrete, n = sigma is None, args.num_inits
     actors, params = make_actors(label, num_bins, args, log_std=None if discrete else math.log(sigma))
     if discrete:  # a_j = -1 + 2j / (K - 1), in float32 as the heads' bins
@@ -559,21 +521,21 @@ def study(label: str, args: Args, state: torch.Tensor, num_bins: int | None, sig
         quadrature = torch.exp(-0.5 * nodes**2)
         quadrature[[0, -1]] *= 0.5
         quadrature = (quadrature / quadrature.sum()).expand(n, -1)  # normalized: sum w = 1 exactly
-        with torch.no_grad():
-            means = torch.stack([actor(state).base_dist.loc.flatten() for actor in actors])  # (N, 1)
+        means = torch.stack([actor(state).base_dist.loc.detach().flatten() for actor in actors])  # (N, 1)
         points = (means + sigma * nodes).view(n, -1, 1, 1)  # raw samples; the environment sees them clipped
         actions = points.flatten(1).clamp(-1.0, 1.0)
-    reward = quadratic_reward(actions, args.reward_peak)
 
-    def measure(theta: dict[str, torch.Tensor]) -> tuple[dict, dict]:
-        """The moments under the paper's r(a) = R, and under the quadratic reward with the baseline b = E[r]."""
+    def reward(a: torch.Tensor) -> torch.Tensor:  # on the executed action a in [-1, 1]: maximal off-centre
+        return 1.0 - (a - args.reward_peak) ** 2
+
+    def measure(theta: dict[str, torch.Tensor]) -> tuple[dict, dict]:  # r = R; the quadratic r, baseline E[r]
         with torch.no_grad():
             log_probs, grams = score_grams(actors[0], theta, state, points)
-        weights = log_probs.exp() if discrete else quadrature
-        expected_reward = (weights * reward).sum(-1, keepdim=True)
-        at_constant = estimator_moments(weights, torch.full_like(reward, args.constant_reward), grams)
-        quadratic = estimator_moments(weights, reward - expected_reward, grams)
-        quadratic["tr_var_no_baseline"] = estimator_moments(weights, reward, grams)["tr_var"]
+        weights, rewards = log_probs.exp() if discrete else quadrature, reward(actions)
+        expected_reward = (weights * rewards).sum(-1, keepdim=True)
+        at_constant = estimator_moments(weights, torch.full_like(rewards, args.constant_reward), grams)
+        quadratic = estimator_moments(weights, rewards - expected_reward, grams)
+        quadratic["tr_var_no_baseline"] = estimator_moments(weights, rewards, grams)["tr_var"]
         quadratic["expected_reward"] = expected_reward.squeeze(-1)
         if discrete:  # how sharp the policy is: sum_j p_j |grad log p_j|^2 R^2, and its modal mass
             quadratic["tr_var_constant"], quadratic["modal_mass"] = at_constant["tr_var"], weights.max(-1).values
@@ -581,248 +543,144 @@ def study(label: str, args: Args, state: torch.Tensor, num_bins: int | None, sig
 
     settings = ("constant_init", "quadratic_init") if discrete else ("gaussian_constant", "gaussian_quadratic")
     results, checks = dict(zip(settings, measure(params), strict=True)), []
-    rewards = (lambda a: torch.full_like(a, args.constant_reward), lambda a: quadratic_reward(a, args.reward_peak))
-    if discrete:
-        sampling = dict(num_samples=args.mc_samples, actions=actions[0])
-    else:
-        sampling = dict(num_samples=args.gaussian_mc_samples, batch_size=args.gaussian_mc_batch_size)
+    bins, batch_size = (actions[0], 1) if discrete else (None, args.gaussian_mc_batch_size)
     for index in range(args.mc_inits):
         seed = args.seed + (7919 * (index + 1) if discrete else 104729 * (index + 1) + round(1e6 * sigma))
-        baselines = (0.0, float(results[settings[1]]["expected_reward"][index]))
-        for setting, reward_of_action, baseline in zip(settings, rewards, baselines, strict=True):
-            estimate, error = monte_carlo(actors[index], state, reward_of_action, baseline, seed, **sampling)
+        baseline = float(results[settings[1]]["expected_reward"][index])
+        coefficients = (lambda a: torch.full_like(a, args.constant_reward), lambda a: reward(a) - baseline)  # noqa: B023
+        for setting, coefficient in zip(settings, coefficients, strict=True):
+            estimate, error = monte_carlo(actors[index], state, coefficient, seed, args.mc_samples, batch_size, bins)
             exact = float(results[setting]["tr_var"][index])
-            z = (estimate - exact) / error if error > 0 else None  # None: no spread seen
-            checks.append(dict(setting=setting, head=label, num_bins=num_bins, sigma=sigma, init=index, exact=exact,
-                               monte_carlo=estimate, standard_error=error, z=z))  # fmt: skip
+            checks.append(dict(setting=setting, head=label, num_bins=num_bins, sigma=sigma, init=index, exact=exact, monte_carlo=estimate,
+                               standard_error=error, z=(estimate - exact) / error if error > 0 else None))  # fmt: skip
     if discrete:
-        # Exact expected-gradient ascent on J = sum_j p_j r(a_j) (no sampling noise): one Adam
-        # over the stacked parameters of all initializations is N independent Adams, since
-        # Adam acts elementwise and the sum of the N objectives separates.
+        # Exact gradient ascent on J = sum_j p_j r(a_j); one Adam on the stacked parameters is N independent
+        # Adams, since Adam acts elementwise and the sum of the N objectives separates.
         theta = {name: value.clone().requires_grad_() for name, value in params.items()}
         optimizer = torch.optim.Adam(theta.values(), lr=args.learning_rate, eps=1e-5, fused=True)
-        every_log_pi = torch.func.vmap(lambda t: log_pi(actors[0], t, state))
+        every_log_pi = torch.func.vmap(lambda t: log_pi(actors[0], t, state, None))
         for step in range(1, max(args.train_steps, default=0) + 1):
             optimizer.zero_grad()
-            (-(every_log_pi(theta).exp() * reward).sum()).backward()
+            (-(every_log_pi(theta).exp() * reward(actions)).sum()).backward()
             optimizer.step()
             if step in args.train_steps:
                 results[f"quadratic_trained{step}"] = measure({name: v.detach() for name, v in theta.items()})[1]
     return results, checks
 
 
-# ======================================================================================
-# Statistics over initializations, tables, files.
-# ======================================================================================
+def make_tables(stats: dict, checks: list[dict], args: Args) -> list[str]:
+    """Markdown tables, padded to line up; a cell is a str.format template over a {quantity: record}."""
 
-STATISTICS = ("mean", "std", "median", "q25", "q75", "min", "max")  # over the initializations
-
-
-def make_records(results: dict, head: str, num_bins: int | None, sigma: float | None) -> list[dict]:
-    """One record per setting and quantity: its statistics and values over the initializations.
-    Settings: constant_init, the paper's r(a) = R at initialization; quadratic_init,
-    r(a) = 1 - (a - peak)^2 with the baseline b = E[r]; quadratic_trained<steps>, the same
-    after that many steps of exact expected-gradient Adam; gaussian_constant and
-    gaussian_quadratic, the gaussian head (log-std = log sigma, r of the clipped action).
-    Quantities: tr_var, tr Var[g] over all actor parameters, and its parts tr_var_output (the
-    head's Linear, and the gaussian's log-std) and tr_var_torso; mean_sq(_output, _torso),
-    |E g|^2; snr, |E g|^2 / tr Var[g]; tr_var_no_baseline; tr_var_constant, the policy's
-    tr Var[g] under r = R (R^2 times the trace of its Fisher information); expected_reward;
-    modal_mass, the probability of the most likely bin."""
-    records = []
-    for setting, quantities in results.items():
-        for quantity, values in quantities.items():
-            values = values.numpy()
-            statistics = [values.mean(), values.std(ddof=1), *np.percentile(values, [50, 25, 75]), values.min(), values.max()]  # fmt: skip
-            record = {"setting": setting, "head": head, "num_bins": num_bins, "sigma": sigma, "quantity": quantity}
-            record |= {"n": values.size} | {name: float(s) for name, s in zip(STATISTICS, statistics, strict=True)}
-            records.append(record | {"values": values.tolist()})
-    return records
-
-
-def make_tables(records: list[dict], checks: list[dict], args: Args) -> list[tuple[str, list[str], list[list[str]]]]:
-    """(title, header, rows) of each table: for the discrete heads rows K and columns heads, a
-    cell a str.format template over that head and K's {quantity: record}; then the gaussian."""
-    cells = {}  # {(setting, head, num_bins, sigma): {quantity: record}}
-    for r in records:
-        cells.setdefault((r["setting"], r["head"], r["num_bins"], r["sigma"]), {})[r["quantity"]] = r
-    heads, ks, n = list(args.heads), args.num_bins, args.num_inits
-    when = {"quadratic_init": "at initialization"}
-    when |= {f"quadratic_trained{s}": f"after {s} Adam steps (lr {args.learning_rate:.3g})" for s in sorted(args.train_steps)}  # fmt: skip
-    specs = [  # (title, setting, template)
-        (f"Paper's setting (r(a) = {args.constant_reward:.3g}, at initialization): tr Var[g], mean ± std over {n} initializations", "constant_init", "{tr_var[mean]:.3g} ± {tr_var[std]:.3g}"),
-        ("Paper's setting: tr Var[g], median [25 %, 75 %]", "constant_init", "{tr_var[median]:.3g} [{tr_var[q25]:.3g}, {tr_var[q75]:.3g}]"),
-        ("Paper's setting: tr Var[g] over the output layer / over the torso (means)", "constant_init", "{tr_var_output[mean]:.3g} / {tr_var_torso[mean]:.3g}"),
-    ]  # fmt: skip
-    for setting, moment in when.items():
-        specs.append((f"r(a) = 1 - (a - {args.reward_peak:.3g})^2 with baseline E[r], {moment}: tr Var[g] mean | SNR median", setting, "{tr_var[mean]:.3g} | {snr[median]:.3g}"))  # fmt: skip
-        specs.append((f"The policy {moment}: E[r] | modal mass | tr Var[g] under r = R (means)", setting, "{expected_reward[mean]:.3f} | {modal_mass[mean]:.2f} | {tr_var_constant[mean]:.3g}"))  # fmt: skip
-    tables = [
-        (
-            title,
-            ["K", *heads],
-            [[str(k)] + [template.format(**cells[(setting, h, k, None)]) for h in heads] for k in ks],
-        )
-        for title, setting, template in specs
-    ]
+    def table(title: str, header: list[str], rows: list[list[str]]) -> str:
+        widths = [max(map(len, column)) for column in zip(header, *rows, strict=True)]
+        lines = ["| " + " | ".join(map(str.ljust, row, widths)) + " |" for row in [header, ["-" * w for w in widths], *rows]]  # fmt: skip
+        return f"**{title}**\n\n" + "\n".join(lines)
 
     def z_scores(no_spread: str, **where) -> str:
         chosen = [check for check in checks if all(check[key] == value for key, value in where.items())]
         return ", ".join(no_spread if check["z"] is None else f"{check['z']:+.1f}" for check in chosen)
 
-    if args.mc_inits:
-        title = f"Monte-Carlo check: (MC - exact) / SE, r = R then quadratic, for the first {args.mc_inits} initialization(s), {args.mc_samples} samples each"  # fmt: skip
-        tables.insert(3, (title, ["K", *heads], [[str(k)] + [z_scores("all one bin", head=h, num_bins=k) for h in heads] for k in ks]))  # fmt: skip
-    columns = {  # c: r = R, q: the quadratic reward with baseline
-        "sigma": "{sigma:.3g}",
-        "tr Var (r = R) mean ± std": "{c[tr_var][mean]:.3g} ± {c[tr_var][std]:.3g}",
-        "output / torso": "{c[tr_var_output][mean]:.3g} / {c[tr_var_torso][mean]:.3g}",
-        "tr Var quadratic": "{q[tr_var][mean]:.3g}",
-        "SNR median": "{q[snr][median]:.3g}",
-        "E[r]": "{q[expected_reward][mean]:.3f}",
+    heads = list(args.heads)
+    # fmt: off
+    specs = [  # (title, setting, cell template)
+        (f"Paper's setting (r(a) = {args.constant_reward:.3g}, at initialization): tr Var[g], mean ± std over {args.num_inits} initializations", "constant_init", "{tr_var[mean]:.3g} ± {tr_var[std]:.3g}"),
+        ("Paper's setting: tr Var[g], median [25 %, 75 %]", "constant_init", "{tr_var[median]:.3g} [{tr_var[q25]:.3g}, {tr_var[q75]:.3g}]"),
+        ("Paper's setting: tr Var[g] over the output layer / over the torso (means)", "constant_init", "{tr_var_output[mean]:.3g} / {tr_var_torso[mean]:.3g}"),
+    ]
+    for setting, when in [("quadratic_init", "at initialization")] + [(f"quadratic_trained{s}", f"after {s} Adam steps (lr {args.learning_rate:.3g})") for s in sorted(args.train_steps)]:
+        specs += [(f"r(a) = 1 - (a - {args.reward_peak:.3g})^2 with baseline E[r], {when}: tr Var[g] mean; SNR median", setting, "{tr_var[mean]:.3g}; {snr[median]:.3g}"),
+                  (f"The policy {when}: E[r]; modal mass; tr Var[g] under r = R (means)", setting, "{expected_reward[mean]:.3f}; {modal_mass[mean]:.2f}; {tr_var_constant[mean]:.3g}")]
+    gaussian = {  # column: (setting, cell template); rows sigma
+        "tr Var (r = R) mean ± std": ("gaussian_constant", "{tr_var[mean]:.3g} ± {tr_var[std]:.3g}"),
+        "output / torso": ("gaussian_constant", "{tr_var_output[mean]:.3g} / {tr_var_torso[mean]:.3g}"),
+        "tr Var quadratic": ("gaussian_quadratic", "{tr_var[mean]:.3g}"), "SNR median": ("gaussian_quadratic", "{snr[median]:.3g}"), "E[r]": ("gaussian_quadratic", "{expected_reward[mean]:.3f}"),
     }
-    rows = []
-    for s in args.sigmas:
-        c, q = cells[("gaussian_constant", "gaussian", None, s)], cells[("gaussian_quadratic", "gaussian", None, s)]
-        rows.append([template.format(sigma=s, c=c, q=q) for template in columns.values()])
-        rows[-1].append(z_scores("no spread", head="gaussian", sigma=s))
-    title = f"Gaussian reference (log-std = log sigma, at initialization, {n} initializations; quadrature; MC z = (MC - exact) / SE, r = R then quadratic)"  # fmt: skip
-    return tables + [(title, [*columns, "MC z"], rows)]
+    # fmt: on
+    tables = []
+    for title, setting, cell in specs:
+        rows = [[str(k)] + [cell.format(**stats[(setting, h, k, None)]) for h in heads] for k in args.num_bins]
+        tables.append(table(title, ["K", *heads], rows))
+    if args.mc_inits:
+        rows = [[str(k)] + [z_scores("all one bin", head=h, num_bins=k) for h in heads] for k in args.num_bins]
+        title = f"Monte-Carlo check: (MC - exact) / SE, r = R then quadratic, for the first {args.mc_inits} initialization(s), {args.mc_samples} samples each"  # fmt: skip
+        tables.insert(3, table(title, ["K", *heads], rows))
+    rows = [[f"{s:.3g}"] + [cell.format(**stats[(setting, "gaussian", None, s)]) for setting, cell in gaussian.values()] for s in args.sigmas]  # fmt: skip
+    rows = [row + [z_scores("no spread", sigma=s)] for row, s in zip(rows, args.sigmas, strict=True)]
+    title = f"Gaussian reference (log-std = log sigma, at initialization, {args.num_inits} initializations; quadrature; MC z = (MC - exact) / SE, r = R then quadratic)"  # fmt: skip
+    return tables + [table(title, ["sigma", *gaussian, "MC z"], rows)]
 
 
-def render(table: tuple[str, list[str], list[list[str]]], console: bool) -> str:
-    """A table as Markdown. On the console its columns are padded to line up; in a file a "|"
-    inside a cell is written &#124;, which Markdown shows as "|" without splitting the cell."""
-    title, header, rows = table
-    grid = [header, *rows]
-    if console:
-        widths = [max(len(row[column]) for row in grid) for column in range(len(header))]
-    else:
-        widths, grid = [1] * len(header), [[cell.replace("|", "&#124;") for cell in row] for row in grid]
-    lines = ["| " + " | ".join(cell.ljust(w) for cell, w in zip(row, widths, strict=True)) + " |" for row in grid]
-    lines.insert(1, "|" + "|".join("-" * (w + 2) for w in widths) + "|")
-    return f"**{title}**\n\n" + "\n".join(lines)
-
-
-def write_csv(path: str, rows: list[dict]) -> None:
-    """Every key of the rows but the per-initialization values; None as an empty field."""
-    with open(path, "w", newline="") as file:
-        writer = csv.DictWriter(file, fieldnames=[key for key in rows[0] if key != "values"], extrasaction="ignore")
-        writer.writeheader()
-        writer.writerows({key: "" if value is None else value for key, value in row.items()} for row in rows)
-
-
-def write_plot(path: str, records: list[dict], args: Args) -> bool:
-    """variance_bandit.png: median and interquartile range over the initializations against K
-    (the gaussian: against sigma); False when matplotlib is not installed."""
+def write_plot(path: str, stats: dict, args: Args) -> bool:
+    """variance_bandit.png (False without matplotlib): medians and interquartile ranges over the initializations."""
     try:
-        import matplotlib
-
-        matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError:
         return False
-    by_key = {(r["setting"], r["head"], r["num_bins"], r["sigma"], r["quantity"]): r for r in records}
-    last = max(args.train_steps, default=None)
-    panels = [("constant_init", "tr_var", "paper's setting: tr Var[g] (r = R)"), ("quadratic_init", "snr", "quadratic r, baseline, init: SNR"),
-              ("quadratic_init", "tr_var", "quadratic r, baseline, init: tr Var[g]")]  # fmt: skip
-    if last is not None:
-        panels += [(f"quadratic_trained{last}", "snr", f"after {last} steps: SNR"),
-                   (f"quadratic_trained{last}", "tr_var_constant", f"after {last} steps: tr Var[g] under r = R")]  # fmt: skip
-    figure, axes = plt.subplots(2, 3, figsize=(15, 8.5))
-    for axis, (setting, quantity, title) in zip(axes.flat, panels + [("gaussian", "tr_var", "gaussian reference: tr Var[g]")], strict=False):  # fmt: skip
-        if setting == "gaussian":
-            xs, curves = args.sigmas, [(f"gaussian_{s}", label) for s, label in (("constant", "r = R"), ("quadratic", "quadratic r, baseline"))]  # fmt: skip
-            curves = [(label, [by_key[(s, "gaussian", None, x, quantity)] for x in xs]) for s, label in curves]
-        else:
-            xs, curves = args.num_bins, [(h, [by_key[(setting, h, k, None, quantity)] for k in args.num_bins]) for h in args.heads]  # fmt: skip
-            axis.set_xticks(list(xs), [str(k) for k in xs], minor=False)  # only the measured K as ticks
-            axis.set_xticks([], minor=True)
-        for label, rows in curves:
-            axis.plot(xs, [r["median"] for r in rows], marker="o", label=label)
+    panels = [("constant_init", "tr_var", "paper's setting (r = R): tr Var[g]"), ("quadratic_init", "snr", "quadratic r with baseline: SNR"),
+              (None, "tr_var", "gaussian reference: tr Var[g]")]  # fmt: skip
+    gaussian = ("gaussian_constant", "gaussian_quadratic")
+    figure, axes = plt.subplots(1, 3, figsize=(16, 4.8))
+    for axis, (setting, quantity, title) in zip(axes, panels, strict=True):
+        xs, curves = (args.num_bins, args.heads) if setting else (args.sigmas, gaussian)
+        for curve in curves:  # a head, or a setting of the gaussian
+            rows = [stats[(setting, curve, x, None) if setting else (curve, "gaussian", None, x)][quantity] for x in xs]
+            axis.plot(xs, [r["median"] for r in rows], marker="o", label=curve)
             axis.fill_between(xs, [r["q25"] for r in rows], [r["q75"] for r in rows], alpha=0.2)
-        axis.set(title=title, xlabel="sigma" if setting == "gaussian" else "K", xscale="log", yscale="log")
+        axis.set(title=title, xlabel="K" if setting else "sigma", xscale="log", yscale="log")
+        axis.minorticks_off()  # ticks at the measured values only
+        axis.set_xticks(list(xs), [f"{x:g}" for x in xs])
         axis.legend(fontsize=8)
-    for axis in axes.flat[len(panels) + 1 :]:
-        axis.set_visible(False)
-    figure.suptitle(f"Policy-gradient variance on a one-step bandit: median and interquartile range over {args.num_inits} initializations")  # fmt: skip
-    figure.tight_layout()
-    figure.savefig(path, dpi=110)
+    figure.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(figure)
     return True
 
 
-def check_args(args: Args) -> None:
-    problems = [
-        (not args.heads, "--heads needs at least one head"),
-        (min(args.num_bins, default=0) < 2, f"--num-bins needs values of at least 2 (got {args.num_bins})"),
-        (args.num_inits < 2, f"--num-inits must be at least 2 for a spread (got {args.num_inits})"),
-        (not 0 <= args.mc_inits <= args.num_inits, f"--mc-inits must lie in [0, --num-inits] (got {args.mc_inits})"),
-        (args.mc_samples < 2, f"--mc-samples must be at least 2 (got {args.mc_samples})"),
-        (not 1 <= args.gaussian_mc_batch_size <= args.gaussian_mc_samples / 2, "--gaussian-mc-samples must hold at least two minibatches of --gaussian-mc-batch-size"),
-        (min(args.train_steps, default=1) < 1, f"--train-steps must be positive (got {args.train_steps})"),
-        (not args.learning_rate > 0, f"--learning-rate must be positive (got {args.learning_rate})"),
-        (min(args.sigmas, default=0) <= 0, f"--sigmas must be positive (got {args.sigmas})"),
-        (args.quadrature_points < 3, f"--quadrature-points must be at least 3 (got {args.quadrature_points})"),
-        (min(args.obs_dim, args.hidden_size, args.torch_threads) < 1, "--obs-dim, --hidden-size and --torch-threads must be positive"),
-        (not (args.unimodal_tau or 1) > 0, f"--unimodal-tau must be positive (got {args.unimodal_tau})"),
-        (not (args.gibbs_tau or 1) > 0, f"--gibbs-tau must be positive (got {args.gibbs_tau})"),
-    ]  # fmt: skip
-    for bad, message in problems:
-        if bad:
-            raise UsageError(message)
-
-
 def run(args: Args) -> dict:
     """The whole study: measure, print the tables, write the files; returns the JSON content."""
-    args = dataclasses.replace(args, **QUICK_SETTINGS) if args.quick else args
-    check_args(args)
-    torch.set_num_threads(args.torch_threads)
+    args = dataclasses.replace(args, **QUICK) if args.quick else args
+    torch.set_num_threads(1)  # fastest for these small networks
     os.makedirs(args.output_dir, exist_ok=True)
     state = torch.randn(1, args.obs_dim, generator=torch.Generator().manual_seed(args.seed), dtype=torch.float64)
-    start, records, checks = time.time(), [], []
-    cases = [(head, k, None) for head in args.heads for k in args.num_bins] + [
-        ("gaussian", None, s) for s in args.sigmas
-    ]
-    for label, num_bins, sigma in cases:
-        results, case_checks = study(label, args, state, num_bins, sigma)
-        records, checks = records + make_records(results, label, num_bins, sigma), checks + case_checks
+    start, records, checks, stats = time.time(), [], [], {}  # stats: {(setting, head, K, sigma): {quantity: record}}
+    cases = [(h, k, None) for h in args.heads for k in args.num_bins] + [("gaussian", None, s) for s in args.sigmas]
+    for head, num_bins, sigma in cases:
+        results, case_checks = study(head, args, state, num_bins, sigma)
+        checks += case_checks
+        for setting, quantities in results.items():
+            for quantity, values in quantities.items():  # its statistics over the initializations
+                v = values.numpy()
+                median, q25, q75 = np.percentile(v, [50, 25, 75])
+                records.append(dict(setting=setting, head=head, num_bins=num_bins, sigma=sigma, quantity=quantity, n=v.size,
+                                    mean=float(v.mean()), std=float(v.std(ddof=1)), median=float(median), q25=float(q25),
+                                    q75=float(q75), min=float(v.min()), max=float(v.max()), values=v.tolist()))  # fmt: skip
+                stats.setdefault((setting, head, num_bins, sigma), {})[quantity] = records[-1]
         case = f"K = {num_bins:2d}" if sigma is None else f"sigma = {sigma:g}"
-        print(f"{label:>17} {case} measured ({time.time() - start:5.1f} s)", flush=True)
-    seconds = time.time() - start
-    tables = make_tables(records, checks, args)
-    print("\n" + "\n\n".join(render(table, console=True) for table in tables) + "\n")
-    zs = [abs(check["z"]) for check in checks if check["z"] is not None]
-    print(f"Monte-Carlo checks: {len(zs)} with spread, largest |z| = {max(zs, default=0.0):.2f}; {len(checks) - len(zs)} where every sample fell in one bin (the exact variance comes from bins of probability below 1 / samples)")  # fmt: skip
-    command = " ".join(["python", os.path.basename(sys.argv[0]), *sys.argv[1:]])
-    summary = dict(
-        command=command, args=dataclasses.asdict(args), measure_seconds=seconds, torch_version=torch.__version__
+        print(f"{head:>17} {case} measured ({time.time() - start:5.1f} s)", flush=True)
+    seconds, zs = time.time() - start, [abs(check["z"]) for check in checks if check["z"] is not None]
+    print("\n" + "\n\n".join(make_tables(stats, checks, args)) + "\n")
+    print(
+        f"Monte-Carlo checks: {len(zs)} with spread, largest |z| = {max(zs, default=0.0):.2f}; "
+        f"{len(checks) - len(zs)} where every sample fell in one bin (the exact variance comes from bins of "
+        "probability below 1 / samples)"
     )
-    summary |= dict(state=state.flatten().tolist(), records=records, monte_carlo_checks=checks)
+    summary = dict(command=" ".join(["python", os.path.basename(sys.argv[0]), *sys.argv[1:]]), args=dataclasses.asdict(args),
+                   measure_seconds=seconds, torch_version=torch.__version__, state=state.flatten().tolist(),
+                   records=records, monte_carlo_checks=checks)  # fmt: skip
     with open(os.path.join(args.output_dir, "results.json"), "w") as file:
         json.dump(summary, file, indent=1)
-    with open(os.path.join(args.output_dir, "tables.md"), "w") as file:
-        file.write("\n\n".join(render(table, console=False) for table in tables) + "\n")
-    write_csv(os.path.join(args.output_dir, "results.csv"), records)
-    written = ["results.json", "tables.md", "results.csv"] + ["monte_carlo_checks.csv"] * bool(checks)
-    if checks:
-        write_csv(os.path.join(args.output_dir, "monte_carlo_checks.csv"), checks)
-    if args.plot and write_plot(os.path.join(args.output_dir, "variance_bandit.png"), records, args):
-        written.append("variance_bandit.png")
-    elif args.plot:
+    with open(os.path.join(args.output_dir, "results.csv"), "w") as file:  # every record but its values
+        columns = [key for key in records[0] if key != "values"]
+        rows = [columns] + [["" if record[c] is None else record[c] for c in columns] for record in records]
+        file.writelines(",".join(map(str, row)) + "\n" for row in rows)
+    if not write_plot(os.path.join(args.output_dir, "variance_bandit.png"), stats, args):
         print("plot skipped: matplotlib is not installed (pip install matplotlib to get variance_bandit.png)")
-    print(f"measured in {seconds:.1f} s; wrote {', '.join(written)} to {args.output_dir}")
+    print(f"measured in {seconds:.1f} s; results in {args.output_dir}")
     return summary
 
 
-def main() -> None:
-    args = tyro.cli(Args)
+if __name__ == "__main__":
     try:
-        run(args)
+        run(tyro.cli(Args))
     except UsageError as error:
         print(f"error: {error}", file=sys.stderr)
         sys.exit(2)
-
-
-if __name__ == "__main__":
-    main()
