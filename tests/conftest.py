@@ -15,6 +15,16 @@ sys.path.insert(0, str(ROOT))
 torch.set_num_threads(1)  # these networks are tiny; more threads only slow them down here
 warnings.filterwarnings("ignore", message=".*is out of date.*")  # the v4 ids are the paper's
 
+# the head diagnostics every training script logs, per head
+HEAD_TAGS = {
+    "gaussian": {"head/std"},
+    "gaussian-tanh": {"head/std"},
+    "beta": {"head/concentration"},
+    "gibbs": {"head/tau", "head/modal_mass", "head/end_bin_mode_share", "head/end_bin_mode_share_max"},
+    "ordinal": {"head/modal_mass", "head/end_bin_mode_share", "head/end_bin_mode_share_max"},
+    "unimodal": {"head/tau", "head/poisson_rate", "head/modal_mass", "head/end_bin_mode_share"},
+}
+
 
 def train_in_process(module, output_dir: Path, run_name: str = "run", **settings) -> dict:
     """module.train(module.Args(...)) with its runs under output_dir; returns summary.json."""

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn as nn
-from conftest import assert_one_line_error, run_script, tensorboard_scalars, train_in_process
+from conftest import HEAD_TAGS, assert_one_line_error, run_script, tensorboard_scalars, train_in_process
 
 import acktr_unimodal as acktr
 
@@ -210,14 +210,6 @@ ACKTR_TAGS = {
     "acktr/value_nu",
     "acktr/value_quadratic_kl",
     "eval/episodic_return",
-}
-HEAD_TAGS = {
-    "gaussian": {"head/std"},
-    "gaussian-tanh": {"head/std"},
-    "beta": {"head/concentration"},
-    "gibbs": {"head/tau", "head/modal_mass", "head/end_bin_mode_share", "head/end_bin_mode_share_max"},
-    "ordinal": {"head/modal_mass", "head/end_bin_mode_share", "head/end_bin_mode_share_max"},
-    "unimodal": {"head/tau", "head/poisson_rate", "head/modal_mass", "head/end_bin_mode_share"},
 }
 HEAD_RUNS = [dict(policy=policy) for policy in HEAD_TAGS]
 HEAD_RUNS += [dict(policy="unimodal", unimodal_variant=v) for v in ("paper", "released")]

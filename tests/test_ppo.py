@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT, assert_one_line_error, run_script, tensorboard_scalars, train_in_process
+from conftest import HEAD_TAGS, ROOT, assert_one_line_error, run_script, tensorboard_scalars, train_in_process
 
 import ppo_unimodal as ppo
 
@@ -30,8 +30,7 @@ def test_every_head_runs_and_logs(tmp_path, policy, variant):
                 "losses/policy_loss", "losses/entropy", "losses/clipfrac", "losses/explained_variance",
                 "eval/episodic_return"}  # fmt: skip
     assert expected <= tags, expected - tags
-    head_tags = {"std"} if policy.startswith("gaussian") else {"concentration"} if policy == "beta" else {"modal_mass"}
-    assert {f"head/{tag}" for tag in head_tags} <= tags
+    assert HEAD_TAGS[policy] <= tags, HEAD_TAGS[policy] - tags
 
 
 def test_same_seed_same_run(tmp_path):

@@ -10,7 +10,7 @@ import re
 import numpy as np
 import pytest
 import torch
-from conftest import assert_one_line_error, run_script, tensorboard_scalars, train_in_process
+from conftest import HEAD_TAGS, assert_one_line_error, run_script, tensorboard_scalars, train_in_process
 
 import trpo_unimodal as trpo
 
@@ -319,14 +319,6 @@ TRPO_TAGS = {
     "trpo/line_search_steps",
     "trpo/line_search_failures",
     "trpo/cg_residual",
-}
-HEAD_TAGS = {
-    "gaussian": {"head/std"},
-    "gaussian-tanh": {"head/std"},
-    "beta": {"head/concentration"},
-    "gibbs": {"head/tau", "head/modal_mass", "head/end_bin_mode_share", "head/end_bin_mode_share_max"},
-    "ordinal": {"head/modal_mass", "head/end_bin_mode_share", "head/end_bin_mode_share_max"},
-    "unimodal": {"head/tau", "head/poisson_rate", "head/modal_mass", "head/end_bin_mode_share"},
 }
 
 
