@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -31,6 +32,29 @@ def test_every_head_runs_and_logs(tmp_path, policy, variant):
                 "eval/episodic_return"}  # fmt: skip
     assert expected <= tags, expected - tags
     assert HEAD_TAGS[policy] <= tags, HEAD_TAGS[policy] - tags
+
+
+def test_a_time_limit_bootstraps_the_value_of_the_final_observation(monkeypatch):
+    """r_T + gamma V(s_T) at a truncation, with the chain cut there; a termination gets r_T alone."""
+    make = gym.make
+    monkeypatch.setattr(gym, "make", lambda env_id, **kwargs: make(env_id, max_episode_steps=5, **kwargs))
+    args = ppo.Args(env_id="Pendulum-v1", policy="gaussian", num_envs=2, hidden_size=8, value_hidden_size=8)
+    envs, agent = ppo.make_vector_env(args), ppo.Agent(3, 1, args)
+    with torch.no_grad():  # V(s) = 3 everywhere
+        agent.critic[-1].weight.zero_()
+        agent.critic[-1].bias.fill_(3.0)
+    normalizer = ppo.Normalizer(3, 2, gamma=0.9)
+    normalizer.reward = lambda reward, episode_end: reward.astype(np.float32)  # raw rewards, to compare
+    obs = torch.as_tensor(normalizer.observation(envs.reset(seed=0)[0], update=True))
+    rollout, episodes = ppo.collect_rollout(agent, envs, normalizer, obs, num_steps=12, gamma=0.9)
+    assert rollout.episode_ends[:, 0].tolist() == [0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0]
+    assert len(episodes) == 4 and all(length == 5 for _, length in episodes)
+    first_return = episodes[0][0]  # the raw return of env 0's first episode, from the wrapper
+    assert rollout.rewards[:5, 0].sum().item() == pytest.approx(first_return + 0.9 * 3.0, rel=1e-5)
+
+
+def test_v5_ids_run(tmp_path):
+    assert train_in_process(ppo, tmp_path, **TINY | dict(env_id="Hopper-v5"))["global_step"] == 128
 
 
 def test_same_seed_same_run(tmp_path):
