@@ -757,8 +757,8 @@ def load_checkpoint(path: str, args=None) -> dict:
     if not isinstance(checkpoint, dict) or checkpoint.get("algorithm") != ALGORITHM:
         raise UsageError(f"{path!r} is not a checkpoint of {ALGORITHM}_unimodal.py")
     saved = checkpoint["args"]
-    different = [f"--{k.replace('_', '-')} {saved[k]} (given {getattr(args, k)})" for k in CHECKPOINT_KEYS
-                 if args is not None and saved[k] != getattr(args, k)]  # fmt: skip
+    different = [f"--{k.replace('_', '-')} {saved.get(k)} (given {getattr(args, k)})" for k in CHECKPOINT_KEYS
+                 if args is not None and saved.get(k) != getattr(args, k)]  # fmt: skip
     if different:
         raise UsageError(f"checkpoint {path!r} was saved with other settings: {', '.join(different)}")
     if args is not None and args.total_timesteps // (args.num_envs * args.num_steps) <= checkpoint["iteration"]:
