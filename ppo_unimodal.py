@@ -114,6 +114,9 @@ class Args:
     """global gradient norm clipping"""
     target_kl: float | None = None
     """stop the epochs of an update early once the approximate KL exceeds this"""
+    compile: bool = False
+    """torch.compile the minibatch loss (forward and backward): about 20 % faster per update after
+    10-30 s of compilation (see README); falls back to eager mode where compilation fails"""
 
     # --- evaluation, checkpoints ---
     eval_every: int = 10
@@ -294,6 +297,17 @@ def log_one_minus_softmax(z: torch.Tensor) -> torch.Tensor:
     return others.logsumexp(-1) - z.logsumexp(-1, keepdim=True)
 
 
+class GumbelCategorical(Categorical):
+    """Categorical sampled by the Gumbel-max trick: argmax_j (logit_j - log E_j) with E_j ~ Exp(1)
+    i.i.d. is exactly a draw from softmax(logits) (-log E is Gumbel), in half the time of
+    torch.multinomial for a rollout step's few bins."""
+
+    def sample(self, sample_shape=()):
+        shape = self._extended_shape(sample_shape) + (self._num_events,)
+        noise = torch.empty(shape, dtype=self.logits.dtype, device=self.logits.device)
+        return (self.logits - noise.exponential_().log()).argmax(-1)
+
+
 class DiscreteHead(nn.Module):
     """Factorized categorical over K bins per dimension; bin j stands for -1 + 2j / (K - 1).
     Subclasses define logits(features) of shape (batch, action_dim, K)."""
@@ -304,7 +318,7 @@ class DiscreteHead(nn.Module):
         self.register_buffer("bin_values", torch.linspace(-1.0, 1.0, num_bins))
 
     def forward(self, features: torch.Tensor) -> Distribution:
-        bins = Categorical(logits=self.logits(features), validate_args=False)
+        bins = GumbelCategorical(logits=self.logits(features), validate_args=False)
         return Independent(bins, 1, validate_args=False)
 
     def to_unit_action(self, sample: torch.Tensor) -> torch.Tensor:
@@ -451,6 +465,51 @@ def check_args(args: Args) -> None:
                          "steps into minibatches of at least 2 samples")  # fmt: skip
 
 
+def ppo_loss(agent: Agent, obs, samples, old_logprobs, advantages, old_values, returns, args: Args):
+    """The clipped surrogate, the (clipped) value loss and the entropy bonus of one minibatch, the
+    same for every head: only log_prob (and entropy) of its distribution enter. Returns the total
+    loss, its policy and value parts and log(pi / pi_old) of each sample."""
+    dist = agent.distribution(obs)
+    log_ratio = dist.log_prob(samples) - old_logprobs
+    ratio = log_ratio.exp()
+    if args.norm_adv:
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    clipped_ratio = ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)
+    policy_loss = torch.max(-advantages * ratio, -advantages * clipped_ratio).mean()
+    new_values = agent.value(obs)
+    value_loss = (new_values - returns) ** 2
+    if args.clip_vloss:
+        clipped_values = old_values + (new_values - old_values).clamp(-args.clip_coef, args.clip_coef)
+        value_loss = torch.max(value_loss, (clipped_values - returns) ** 2)
+    value_loss = 0.5 * value_loss.mean()
+    loss = policy_loss + args.vf_coef * value_loss
+    if args.ent_coef:  # the entropy's graph costs a backward pass through it: only when it counts
+        loss = loss - args.ent_coef * dist.entropy().mean()
+    return loss, policy_loss, value_loss, log_ratio
+
+
+def compiled(function, enabled: bool):
+    """torch.compile(function) when enabled. A 2 x 128 MLP at batch 64 spends most of its time
+    in per-operation overhead, which compilation fuses away. Where it cannot compile (no C++
+    compiler, an unsupported Python), the first call says so in one line and runs eagerly."""
+    if not enabled:
+        return function
+    current = torch.compile(function)
+
+    def call(*args):
+        nonlocal current
+        try:
+            return current(*args)
+        except Exception as error:  # noqa: BLE001 - any compiler failure falls back the same way
+            if current is function:
+                raise
+            print(f"--compile: torch.compile is not available here ({type(error).__name__}); running eagerly")
+            current = function
+            return function(*args)
+
+    return call
+
+
 def train(args: Args) -> dict:
     # --- set-up: environments, agent, optimizer; with --resume, their saved state ---
     check_args(args)
@@ -462,6 +521,7 @@ def train(args: Args) -> dict:
     # fused: the whole Adam update in one kernel; on the CPU the foreach path still loops over
     # the parameter tensors, about 0.3 ms of each Humanoid minibatch step (profile_step.py).
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
+    loss_function = compiled(ppo_loss, args.compile)
     run, start_iteration, global_step, saved = start_run(args, agent, normalizer)
     if saved:
         optimizer.load_state_dict(saved["optimizer"])
@@ -479,51 +539,40 @@ def train(args: Args) -> dict:
         next_obs, global_step = rollout.next_obs, global_step + batch_size
         batch = compute_gae(agent, rollout, args.gamma, args.gae_lambda)
 
-        # --- PPO-clip update, the same for every head: only log_prob and entropy enter ---
+        # --- PPO-clip update: epochs of shuffled minibatches, each one Adam step on ppo_loss ---
         clip_fractions = []
         for _epoch in range(args.update_epochs):
             permutation = torch.randperm(batch_size, device=device)
             for start in range(0, batch_size, minibatch_size):
                 index = permutation[start : start + minibatch_size]
-                dist = agent.distribution(batch.obs[index])
-                new_logprob, entropy = dist.log_prob(batch.samples[index]), dist.entropy()
-                log_ratio = new_logprob - batch.logprobs[index]
-                ratio = log_ratio.exp()
-                with torch.no_grad():
-                    old_approx_kl = (-log_ratio).mean()
-                    approx_kl = ((ratio - 1) - log_ratio).mean()  # k3 estimator, unbiased and >= 0
-                    clip_fractions.append(((ratio - 1.0).abs() > args.clip_coef).float().mean().item())
-                advantages = batch.advantages[index]
-                if args.norm_adv:
-                    advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-                clipped_ratio = ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)
-                policy_loss = torch.max(-advantages * ratio, -advantages * clipped_ratio).mean()
-                new_value, old_value, returns = agent.value(batch.obs[index]), batch.values[index], batch.returns[index]
-                value_loss = (new_value - returns) ** 2
-                if args.clip_vloss:
-                    clipped_value = old_value + (new_value - old_value).clamp(-args.clip_coef, args.clip_coef)
-                    value_loss = torch.max(value_loss, (clipped_value - returns) ** 2)
-                value_loss = 0.5 * value_loss.mean()
-                entropy_loss = entropy.mean()
-                loss = policy_loss - args.ent_coef * entropy_loss + args.vf_coef * value_loss
-                check_finite(iteration, policy_loss=policy_loss, value_loss=value_loss, entropy=entropy_loss)
+                loss, policy_loss, value_loss, log_ratio = loss_function(
+                    agent, batch.obs[index], batch.samples[index], batch.logprobs[index], batch.advantages[index],
+                    batch.values[index], batch.returns[index], args,
+                )  # fmt: skip
                 optimizer.zero_grad()
                 loss.backward()
                 grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm, foreach=True)
-                check_finite(iteration, gradient_norm=grad_norm)
+                check_finite(iteration, gradient_norm=grad_norm)  # a non-finite loss shows here too
                 optimizer.step()
+                with torch.no_grad():
+                    ratio = log_ratio.exp()
+                    old_approx_kl = (-log_ratio).mean()
+                    approx_kl = ((ratio - 1) - log_ratio).mean()  # k3 estimator, unbiased and >= 0
+                    clip_fractions.append(((ratio - 1.0).abs() > args.clip_coef).float().mean())
             if args.target_kl is not None and approx_kl > args.target_kl:
                 break
 
         # --- log, evaluate, checkpoint ---
+        with torch.no_grad():
+            entropy = agent.distribution(batch.obs).entropy().mean()  # of the updated policy
         scalars = {
             "charts/learning_rate": optimizer.param_groups[0]["lr"],
             "losses/value_loss": value_loss.item(),
             "losses/policy_loss": policy_loss.item(),
-            "losses/entropy": entropy_loss.item(),
+            "losses/entropy": entropy.item(),
             "losses/old_approx_kl": old_approx_kl.item(),
             "losses/approx_kl": approx_kl.item(),
-            "losses/clipfrac": float(np.mean(clip_fractions)),
+            "losses/clipfrac": torch.stack(clip_fractions).mean().item(),
         }
         end_iteration(run, agent, normalizer, eval_env, batch, episodes, scalars, iteration, num_iterations,
                       global_step, {"optimizer": optimizer.state_dict()})  # fmt: skip
@@ -650,8 +699,6 @@ class Rollout:
 
     obs: torch.Tensor
     samples: torch.Tensor
-    logprobs: torch.Tensor
-    values: torch.Tensor
     rewards: torch.Tensor
     episode_ends: torch.Tensor
     next_obs: torch.Tensor  # where the next rollout starts
@@ -659,13 +706,13 @@ class Rollout:
 
 def collect_rollout(agent, envs, normalizer, obs, num_steps: int, gamma: float) -> tuple[Rollout, list]:
     """num_steps steps of every environment with actions sampled from the current policy, and
-    the (return, length) of each episode that ended meanwhile."""
+    the (return, length) of each episode that ended meanwhile. Each step runs only what acting
+    needs, the policy at batch size 1: log-probabilities and values of the whole rollout are
+    one batched pass afterwards (compute_gae), a small fraction of the per-step cost."""
     device, columns, episodes = obs.device, [], []
     for _step in range(num_steps):
         with torch.no_grad():
-            dist = agent.distribution(obs)
-            sample = dist.sample()
-            logprob, value = dist.log_prob(sample), agent.value(obs)
+            sample = agent.distribution(obs).sample()
         raw_obs, reward, terminated, truncated, infos = envs.step(agent.head.to_unit_action(sample).cpu().numpy())
         episode_end = terminated | truncated
         scaled_reward = normalizer.reward(reward, episode_end)
@@ -681,15 +728,17 @@ def collect_rollout(agent, envs, normalizer, obs, num_steps: int, gamma: float) 
         if "episode" in infos:
             ended = infos["_episode"]
             episodes += zip(infos["episode"]["r"][ended].tolist(), infos["episode"]["l"][ended].tolist(), strict=True)
-        rewards, ends = (torch.as_tensor(x, dtype=torch.float32, device=device) for x in (scaled_reward, episode_end))
-        columns.append((obs, sample.float(), logprob, value, rewards, ends))
+        columns.append((obs, sample.float(), scaled_reward, episode_end))
         obs = next_obs
-    return Rollout(*(torch.stack(column) for column in zip(*columns, strict=True)), next_obs=obs), episodes
+    observations, samples, rewards, ends = zip(*columns, strict=True)
+    rewards, ends = (torch.as_tensor(np.stack(x), dtype=torch.float32, device=device) for x in (rewards, ends))
+    return Rollout(torch.stack(observations), torch.stack(samples), rewards, ends, next_obs=obs), episodes
 
 
 @dataclass
 class Batch:
-    """One rollout flattened over (step, environment), with its advantages and returns."""
+    """One rollout flattened over (step, environment), with the policy's log-probabilities and
+    values at collection time, and the advantages and returns."""
 
     obs: torch.Tensor
     samples: torch.Tensor
@@ -702,16 +751,19 @@ class Batch:
 def compute_gae(agent, rollout: Rollout, gamma: float, gae_lambda: float) -> Batch:
     """Generalized advantage estimation (Schulman et al. 2016). With SAME_STEP autoreset the
     value after an episode end belongs to the next episode, so it is masked out, never mixed in."""
+    obs, samples = rollout.obs.flatten(0, 1), rollout.samples.flatten(0, 1)
     with torch.no_grad():
+        logprobs, flat_values = agent.distribution(obs).log_prob(samples), agent.value(obs)
         following_value = agent.value(rollout.next_obs)
+    values = flat_values.view(rollout.rewards.shape)
     advantages, last_advantage = torch.zeros_like(rollout.rewards), torch.zeros_like(following_value)
     for t in reversed(range(len(rollout.rewards))):
         not_end = 1.0 - rollout.episode_ends[t]
-        delta = rollout.rewards[t] + gamma * following_value * not_end - rollout.values[t]
+        delta = rollout.rewards[t] + gamma * following_value * not_end - values[t]
         last_advantage = delta + gamma * gae_lambda * not_end * last_advantage
-        advantages[t], following_value = last_advantage, rollout.values[t]
-    flat = [x.flatten(0, 1) for x in (rollout.obs, rollout.samples, rollout.logprobs, rollout.values, advantages)]
-    return Batch(*flat, returns=flat[3] + flat[4])
+        advantages[t], following_value = last_advantage, values[t]
+    advantages = advantages.flatten()
+    return Batch(obs, samples, logprobs, flat_values, advantages, returns=flat_values + advantages)
 
 
 def evaluate(agent: Agent, normalizer: Normalizer, env: gym.Env, episodes: int, seed: int) -> list[float]:

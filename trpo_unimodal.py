@@ -297,6 +297,17 @@ def log_one_minus_softmax(z: torch.Tensor) -> torch.Tensor:
     return others.logsumexp(-1) - z.logsumexp(-1, keepdim=True)
 
 
+class GumbelCategorical(Categorical):
+    """Categorical sampled by the Gumbel-max trick: argmax_j (logit_j - log E_j) with E_j ~ Exp(1)
+    i.i.d. is exactly a draw from softmax(logits) (-log E is Gumbel), in half the time of
+    torch.multinomial for a rollout step's few bins."""
+
+    def sample(self, sample_shape=()):
+        shape = self._extended_shape(sample_shape) + (self._num_events,)
+        noise = torch.empty(shape, dtype=self.logits.dtype, device=self.logits.device)
+        return (self.logits - noise.exponential_().log()).argmax(-1)
+
+
 class DiscreteHead(nn.Module):
     """Factorized categorical over K bins per dimension; bin j stands for -1 + 2j / (K - 1).
     Subclasses define logits(features) of shape (batch, action_dim, K)."""
@@ -307,7 +318,7 @@ class DiscreteHead(nn.Module):
         self.register_buffer("bin_values", torch.linspace(-1.0, 1.0, num_bins))
 
     def forward(self, features: torch.Tensor) -> Distribution:
-        bins = Categorical(logits=self.logits(features), validate_args=False)
+        bins = GumbelCategorical(logits=self.logits(features), validate_args=False)
         return Independent(bins, 1, validate_args=False)
 
     def to_unit_action(self, sample: torch.Tensor) -> torch.Tensor:
@@ -793,8 +804,6 @@ class Rollout:
 
     obs: torch.Tensor
     samples: torch.Tensor
-    logprobs: torch.Tensor
-    values: torch.Tensor
     rewards: torch.Tensor
     episode_ends: torch.Tensor
     next_obs: torch.Tensor  # where the next rollout starts
@@ -802,13 +811,13 @@ class Rollout:
 
 def collect_rollout(agent, envs, normalizer, obs, num_steps: int, gamma: float) -> tuple[Rollout, list]:
     """num_steps steps of every environment with actions sampled from the current policy, and
-    the (return, length) of each episode that ended meanwhile."""
+    the (return, length) of each episode that ended meanwhile. Each step runs only what acting
+    needs, the policy at batch size 1: log-probabilities and values of the whole rollout are
+    one batched pass afterwards (compute_gae), a small fraction of the per-step cost."""
     device, columns, episodes = obs.device, [], []
     for _step in range(num_steps):
         with torch.no_grad():
-            dist = agent.distribution(obs)
-            sample = dist.sample()
-            logprob, value = dist.log_prob(sample), agent.value(obs)
+            sample = agent.distribution(obs).sample()
         raw_obs, reward, terminated, truncated, infos = envs.step(agent.head.to_unit_action(sample).cpu().numpy())
         episode_end = terminated | truncated
         scaled_reward = normalizer.reward(reward, episode_end)
@@ -824,15 +833,17 @@ def collect_rollout(agent, envs, normalizer, obs, num_steps: int, gamma: float) 
         if "episode" in infos:
             ended = infos["_episode"]
             episodes += zip(infos["episode"]["r"][ended].tolist(), infos["episode"]["l"][ended].tolist(), strict=True)
-        rewards, ends = (torch.as_tensor(x, dtype=torch.float32, device=device) for x in (scaled_reward, episode_end))
-        columns.append((obs, sample.float(), logprob, value, rewards, ends))
+        columns.append((obs, sample.float(), scaled_reward, episode_end))
         obs = next_obs
-    return Rollout(*(torch.stack(column) for column in zip(*columns, strict=True)), next_obs=obs), episodes
+    observations, samples, rewards, ends = zip(*columns, strict=True)
+    rewards, ends = (torch.as_tensor(np.stack(x), dtype=torch.float32, device=device) for x in (rewards, ends))
+    return Rollout(torch.stack(observations), torch.stack(samples), rewards, ends, next_obs=obs), episodes
 
 
 @dataclass
 class Batch:
-    """One rollout flattened over (step, environment), with its advantages and returns."""
+    """One rollout flattened over (step, environment), with the policy's log-probabilities and
+    values at collection time, and the advantages and returns."""
 
     obs: torch.Tensor
     samples: torch.Tensor
@@ -845,16 +856,19 @@ class Batch:
 def compute_gae(agent, rollout: Rollout, gamma: float, gae_lambda: float) -> Batch:
     """Generalized advantage estimation (Schulman et al. 2016). With SAME_STEP autoreset the
     value after an episode end belongs to the next episode, so it is masked out, never mixed in."""
+    obs, samples = rollout.obs.flatten(0, 1), rollout.samples.flatten(0, 1)
     with torch.no_grad():
+        logprobs, flat_values = agent.distribution(obs).log_prob(samples), agent.value(obs)
         following_value = agent.value(rollout.next_obs)
+    values = flat_values.view(rollout.rewards.shape)
     advantages, last_advantage = torch.zeros_like(rollout.rewards), torch.zeros_like(following_value)
     for t in reversed(range(len(rollout.rewards))):
         not_end = 1.0 - rollout.episode_ends[t]
-        delta = rollout.rewards[t] + gamma * following_value * not_end - rollout.values[t]
+        delta = rollout.rewards[t] + gamma * following_value * not_end - values[t]
         last_advantage = delta + gamma * gae_lambda * not_end * last_advantage
-        advantages[t], following_value = last_advantage, rollout.values[t]
-    flat = [x.flatten(0, 1) for x in (rollout.obs, rollout.samples, rollout.logprobs, rollout.values, advantages)]
-    return Batch(*flat, returns=flat[3] + flat[4])
+        advantages[t], following_value = last_advantage, values[t]
+    advantages = advantages.flatten()
+    return Batch(obs, samples, logprobs, flat_values, advantages, returns=flat_values + advantages)
 
 
 def evaluate(agent: Agent, normalizer: Normalizer, env: gym.Env, episodes: int, seed: int) -> list[float]:

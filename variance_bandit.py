@@ -254,6 +254,17 @@ def log_one_minus_softmax(z: torch.Tensor) -> torch.Tensor:
     return others.logsumexp(-1) - z.logsumexp(-1, keepdim=True)
 
 
+class GumbelCategorical(Categorical):
+    """Categorical sampled by the Gumbel-max trick: argmax_j (logit_j - log E_j) with E_j ~ Exp(1)
+    i.i.d. is exactly a draw from softmax(logits) (-log E is Gumbel), in half the time of
+    torch.multinomial for a rollout step's few bins."""
+
+    def sample(self, sample_shape=()):
+        shape = self._extended_shape(sample_shape) + (self._num_events,)
+        noise = torch.empty(shape, dtype=self.logits.dtype, device=self.logits.device)
+        return (self.logits - noise.exponential_().log()).argmax(-1)
+
+
 class DiscreteHead(nn.Module):
     """Factorized categorical over K bins per dimension; bin j stands for -1 + 2j / (K - 1).
     Subclasses define logits(features) of shape (batch, action_dim, K)."""
@@ -264,7 +275,7 @@ class DiscreteHead(nn.Module):
         self.register_buffer("bin_values", torch.linspace(-1.0, 1.0, num_bins))
 
     def forward(self, features: torch.Tensor) -> Distribution:
-        bins = Categorical(logits=self.logits(features), validate_args=False)
+        bins = GumbelCategorical(logits=self.logits(features), validate_args=False)
         return Independent(bins, 1, validate_args=False)
 
     def to_unit_action(self, sample: torch.Tensor) -> torch.Tensor:

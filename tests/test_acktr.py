@@ -296,7 +296,7 @@ def test_args_match_ppo():
 
     assert set(ppo.Args.__dataclass_fields__) - set(acktr.Args.__dataclass_fields__) <= {
         "learning_rate", "anneal_lr", "num_minibatches", "update_epochs", "clip_coef", "clip_vloss",
-        "vf_coef", "max_grad_norm", "target_kl",
+        "vf_coef", "max_grad_norm", "target_kl", "compile",
     }  # fmt: skip
     assert acktr.ALGORITHM == "acktr"
 

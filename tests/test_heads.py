@@ -288,3 +288,17 @@ def test_learned_gibbs_tau_starts_midway_when_its_default_is_on_the_bound():
     args.tau = None  # head_args picks 2.0 for this case; here the default rule is under test
     agent = ppo.Agent(OBS_DIM, ACTION_DIM, args)
     torch.testing.assert_close(agent.head.temperature(), torch.full((ACTION_DIM,), 2.25))
+
+
+def test_gumbel_max_sampling_draws_the_categorical_probabilities():
+    """The discrete heads sample by Gumbel-max; the frequencies of 200k draws match softmax(logits)
+    within 5 standard errors in every bin, for flat, peaked and very unequal probabilities."""
+    torch.manual_seed(0)
+    logits = torch.tensor([[0.0, 0.0, 0.0, 0.0], [3.0, 0.0, -1.0, 0.5], [-6.0, 0.0, 2.0, -9.0]])
+    dist = ppo.GumbelCategorical(logits=logits)
+    draws = 200_000
+    counts = torch.nn.functional.one_hot(dist.sample((draws,)), 4).sum(0).double()
+    probs = dist.probs.double()
+    standard_error = (probs * (1 - probs) / draws).sqrt()
+    assert ((counts / draws - probs).abs() <= 5 * standard_error + 1e-12).all(), (counts / draws, probs)
+    assert dist.sample((7,)).shape == (7, 3)

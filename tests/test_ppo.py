@@ -225,3 +225,32 @@ def test_learns_inverted_pendulum(tmp_path, policy):
     summary = train_in_process(ppo, tmp_path, env_id="InvertedPendulum-v4", policy=policy, total_timesteps=50_000,
                                seed=1, eval_every=0)  # fmt: skip
     assert summary["final_eval_mean"] >= 500, summary["final_eval_returns"]
+
+
+def test_compile_falls_back_to_eager_with_one_line(tmp_path, monkeypatch, capsys):
+    def no_compiler(function):
+        def fails(*args):
+            raise RuntimeError("no C++ compiler")
+
+        return fails
+
+    monkeypatch.setattr(ppo.torch, "compile", no_compiler)
+    assert train_in_process(ppo, tmp_path, compile=True, **TINY)["global_step"] == 128
+    lines = [line for line in capsys.readouterr().out.splitlines() if "--compile" in line]
+    assert lines == ["--compile: torch.compile is not available here (RuntimeError); running eagerly"]
+
+
+@pytest.mark.learning
+def test_compiled_loss_equals_the_eager_loss():
+    """torch.compile changes how ppo_loss runs, not what it computes (a real compilation, ~10-30 s)."""
+    torch.manual_seed(0)
+    args = ppo.Args(policy="unimodal", hidden_size=16, value_hidden_size=16)
+    agent = ppo.Agent(5, 2, args)
+    obs = torch.randn(64, 5)
+    with torch.no_grad():
+        samples = agent.distribution(obs).sample().float()
+        old_logprobs = agent.distribution(obs).log_prob(samples) + 0.1 * torch.randn(64)
+    inputs = (agent, obs, samples, old_logprobs, torch.randn(64), torch.randn(64), torch.randn(64), args)
+    compiled_loss = ppo.compiled(ppo.ppo_loss, True)
+    for eager, fused in zip(ppo.ppo_loss(*inputs), compiled_loss(*inputs), strict=True):
+        torch.testing.assert_close(fused, eager, rtol=1e-5, atol=1e-6)
