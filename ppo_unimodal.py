@@ -542,13 +542,13 @@ def train(args: Args) -> dict:
         # --- PPO-clip update: epochs of shuffled minibatches, each one Adam step on ppo_loss ---
         clip_fractions = []
         for _epoch in range(args.update_epochs):
+            # one shuffled copy per epoch, minibatches are views of it: 6 gathers per epoch, not per minibatch
             permutation = torch.randperm(batch_size, device=device)
+            fields = (batch.obs, batch.samples, batch.logprobs, batch.advantages, batch.values, batch.returns)
+            shuffled = [tensor[permutation] for tensor in fields]
             for start in range(0, batch_size, minibatch_size):
-                index = permutation[start : start + minibatch_size]
-                loss, policy_loss, value_loss, log_ratio = loss_function(
-                    agent, batch.obs[index], batch.samples[index], batch.logprobs[index], batch.advantages[index],
-                    batch.values[index], batch.returns[index], args,
-                )  # fmt: skip
+                minibatch = [tensor[start : start + minibatch_size] for tensor in shuffled]
+                loss, policy_loss, value_loss, log_ratio = loss_function(agent, *minibatch, args)
                 optimizer.zero_grad()
                 loss.backward()
                 grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm, foreach=True)
