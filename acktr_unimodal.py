@@ -19,16 +19,19 @@ gradient (A kron G + damping I)^-1 vec(dW) of the layer's gradient dW is exactly
 
     V = Q_G [(Q_G^T dW Q_A) / (d_G d_A^T + damping)] Q_A^T          (division elementwise)
 
-One factor nu for all layers keeps the step lr nu V inside the trust region, i.e. its
-quadratic KL estimate 0.5 lr^2 nu^2 sum <V, dW> at most kl_clip / 2:
+One factor nu for all layers keeps the step lr nu V inside the trust region kl_clip (baselines'
+form, which bounds the quadratic KL estimate 0.5 lr^2 nu^2 sum <V, dW> of a binding step by
+kl_clip / 2, not kl_clip):
 
     nu = min(1, sqrt(kl_clip / (lr^2 sum_layers <V, dW>)))
 
 and SGD with momentum m takes it: buffer = m buffer + nu V, W -= lr (1 - m) buffer. After
 each policy step the step size adapts to the KL measured between the old and new policy on
-the rollout: lr / 1.5 when it exceeds 2 kl_clip, lr * 1.5 when it is below kl_clip / 2. The
-critic takes --value-iterations steps of the same kind on the squared error (its Fisher is
-the Gauss-Newton matrix), each inside its own trust region --value-kl-clip.
+the rollout, aiming at a separate, smaller target: lr / 1.5 when it exceeds 2 target_kl,
+lr * 1.5 when it is below target_kl / 2 (kept in [1e-8, 1]). The critic is baselines' value
+function: each update takes --value-iterations steps of the same kind on the squared error,
+each after a fresh Fisher pass (its Fisher is the Gauss-Newton matrix), the first 50 plain SGD.
+All defaults are those of OpenAI baselines' acktr_cont.py and value_functions.py.
 
 Usage:
     python acktr_unimodal.py --env-id Hopper-v4 --num-bins 11
@@ -97,6 +100,9 @@ class Args:
     unimodal_variant: Literal["poisson", "paper", "released"] = "poisson"
     """poisson: softmax(+h/tau) (correct, unimodal); paper: the printed extra ordinal step;
     released: the per-bin transform of the paper's released code (see README)"""
+    ordinal_variant: Literal["formula", "released"] = "formula"
+    """formula: the ordinal head of Tang & Agrawal's paper; released: the per-bin transform their
+    released code computes instead (see README)"""
     hidden_size: int = 128
     """units in each of the two hidden layers of the policy network (paper: 128)"""
     value_hidden_size: int = 128
@@ -114,26 +120,30 @@ class Args:
     ent_coef: float = 0.0
     """entropy bonus coefficient"""
     learning_rate: float = 0.03
-    """initial K-FAC step size of the policy (adapted from the measured KL with --adaptive-lr)"""
+    """initial K-FAC step size of the policy (adapted towards --target-kl with --adaptive-lr)"""
     adaptive_lr: bool = True
     """after each update divide the policy step size by 1.5 when the measured KL exceeds
-    2 kl-clip and multiply it by 1.5 when it is below kl-clip / 2 (kept in [1e-4, 10])"""
-    kl_clip: float = 0.002
-    """policy trust region: the step satisfies lr^2 nu^2 sum <V, dW> <= kl-clip (paper: 0.02, 0.002)"""
-    value_learning_rate: float = 0.25
-    """K-FAC step size of the critic (its Fisher is the Gauss-Newton matrix of the squared error)"""
-    value_kl_clip: float = 0.05
-    """critic trust region on the value change, the KL between N(v_old, 1) and N(v_new, 1)"""
-    value_iterations: int = 5
-    """critic K-FAC steps on the whole rollout per update"""
+    2 target-kl and multiply it by 1.5 when it is below target-kl / 2 (kept in [1e-8, 1])"""
+    kl_clip: float = 0.01
+    """policy trust region: lr^2 nu^2 sum <V, dW> <= kl-clip, so a step's quadratic KL is at most
+    kl-clip / 2 (baselines' K-FAC clip_kl)"""
+    target_kl: float = 0.002
+    """measured KL per update that the step-size adaptation aims at (baselines' desired_kl; the
+    paper's ACKTR KL settings are 0.02 and 0.002)"""
+    value_learning_rate: float = 0.001
+    """K-FAC step size of the critic (baselines' value function)"""
+    value_kl_clip: float = 0.3
+    """critic trust region, on the quadratic change of the value (baselines' value function)"""
+    value_iterations: int = 25
+    """critic K-FAC steps on the whole rollout per update, each after a fresh Fisher pass"""
     damping: float = 1e-2
-    """added to the eigenvalue products d_G d_A^T before dividing"""
+    """policy: added to the eigenvalue products d_G d_A^T before dividing"""
     stat_decay: float = 0.99
-    """running-average decay of the Kronecker factors A and G"""
+    """policy: running-average decay of the Kronecker factors A and G"""
     momentum: float = 0.9
-    """SGD momentum applied to the scaled natural gradient"""
+    """SGD momentum applied to the scaled natural gradient (policy and critic)"""
     eigen_every: int = 2
-    """Fisher passes (one per update) between eigendecompositions of the factors"""
+    """Fisher passes between eigendecompositions of the factors (policy and critic)"""
 
     # --- evaluation, checkpoints ---
     eval_every: int = 10
@@ -305,6 +315,14 @@ def ordinal_logits(log_s: torch.Tensor, log_not_s: torch.Tensor) -> torch.Tensor
     return log_s.cumsum(-1) + (cumulative_not[..., -1:] - cumulative_not)
 
 
+def released_logits(log_s: torch.Tensor, log_not_s: torch.Tensor) -> torch.Tensor:
+    """logit_j = (K - j) log s_j + j log(1 - s_j), j = 0..K-1: the released TensorFlow code of
+    Tang & Agrawal (and of the seed paper, a fork of it) sums its mask m[i, j] = [i + j <= K - 1]
+    over the other axis than ordinal_logits' formula needs, so no bin is coupled to another."""
+    bin_index = torch.arange(log_s.shape[-1], dtype=log_s.dtype, device=log_s.device)
+    return (log_s.shape[-1] - bin_index) * log_s + bin_index * log_not_s
+
+
 def log_one_minus_softmax(z: torch.Tensor) -> torch.Tensor:
     """log(1 - softmax(z)) exactly: logsumexp of the other logits minus logsumexp of all.
     (log1p(-p) on a rounded p loses everything once p is within float eps of 1.)"""
@@ -371,17 +389,21 @@ class GibbsHead(DiscreteHead):
 
 
 class OrdinalHead(DiscreteHead):
-    """Ordinal parameterization (Tang & Agrawal 2020): s_j = sigmoid(l_j), logits L_k as in
-    ordinal_logits. Since L_k - L_0 = l_1 + ... + l_k, it is a softmax over a cumulative
-    sum of the network outputs (l_0 has no effect)."""
+    """Ordinal parameterization (Tang & Agrawal 2020): s_j = sigmoid(l_j).
+    formula:  the paper's logits L_k as in ordinal_logits. Since L_k - L_0 = l_1 + ... + l_k,
+              it is a softmax over a cumulative sum of the network outputs (l_0 has no effect).
+    released: what their released code computes instead, released_logits: each bin's logit
+              depends on its own s_j only. Equal scores give logits linear in j, so the mass
+              goes to bin 0 when s > 1/2 (the formula sends it to bin K - 1)."""
 
-    def __init__(self, hidden: int, action_dim: int, num_bins: int):
+    def __init__(self, hidden: int, action_dim: int, num_bins: int, variant: str):
         super().__init__(action_dim, num_bins)
         self.scores = layer_init(nn.Linear(hidden, action_dim * num_bins), std=0.01)
+        self.transform = ordinal_logits if variant == "formula" else released_logits
 
     def logits(self, features: torch.Tensor) -> torch.Tensor:
         scores = self.scores(features).unflatten(-1, (self.action_dim, self.num_bins))
-        return ordinal_logits(F.logsigmoid(scores), F.logsigmoid(-scores))
+        return self.transform(F.logsigmoid(scores), F.logsigmoid(-scores))
 
 
 class UnimodalHead(DiscreteHead):
@@ -394,8 +416,8 @@ class UnimodalHead(DiscreteHead):
     paper:    the printed extra ordinal step (eq. 5) on top of p: softmax of
               sum_{j<=l} log p_j + sum_{j>l} log(1 - p_j). Its successive differences are
               logit(p_l), positive only where p_l > 1/2, so the mode sits at bin 0.
-    released: the per-bin transform of the paper's released code, logit_i =
-              (K - i) log p_i + i log(1 - p_i), with j = 1..K and rate bias 0."""
+    released: the per-bin transform of the paper's released code on p (released_logits),
+              with counts j = 1..K in the pmf and rate bias 0."""
 
     def __init__(self, hidden: int, action_dim: int, num_bins: int, temperature: Temperature, variant: str):
         super().__init__(action_dim, num_bins)
@@ -421,10 +443,7 @@ class UnimodalHead(DiscreteHead):
         if self.variant == "poisson":
             return z
         log_p, log_not_p = z.log_softmax(-1), log_one_minus_softmax(z)
-        if self.variant == "paper":
-            return ordinal_logits(log_p, log_not_p)
-        bin_index = torch.arange(self.num_bins, dtype=z.dtype, device=z.device)
-        return (self.num_bins - bin_index) * log_p + bin_index * log_not_p
+        return (ordinal_logits if self.variant == "paper" else released_logits)(log_p, log_not_p)
 
     def diagnostics(self, features: torch.Tensor) -> dict[str, float]:
         return super().diagnostics(features) | {"poisson_rate": self.poisson_rate(features).mean().item()}
@@ -436,7 +455,7 @@ def make_head(args, hidden: int, action_dim: int) -> nn.Module:
     if args.policy == "beta":
         return BetaHead(hidden, action_dim)
     if args.policy == "ordinal":
-        return OrdinalHead(hidden, action_dim, args.num_bins)
+        return OrdinalHead(hidden, action_dim, args.num_bins, args.ordinal_variant)
     temperature = Temperature(action_dim, resolved_tau(args), args.learn_tau, args.tau_min, args.tau_max)
     if args.policy == "gibbs":
         return GibbsHead(hidden, action_dim, args.num_bins, temperature)
@@ -483,14 +502,15 @@ def eigen(matrix: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return values.clamp(min=0.0).to(matrix.dtype), vectors.to(matrix.dtype)
 
 
-def kronecker_precondition(grad: torch.Tensor, eigen_a: tuple, eigen_g: tuple, damping: float) -> torch.Tensor:
+def kronecker_precondition(grad: torch.Tensor, eigen_a: tuple, eigen_g: tuple, damping: float, power: int = -1) -> torch.Tensor:  # fmt: skip
     """V = Q_G [(Q_G^T dW Q_A) / (d_G d_A^T + damping)] Q_A^T for dW of shape (out, in + 1).
     With column-major vec, vec(G X A) = (A kron G) vec(X) and A kron G = (Q_A kron Q_G)
     diag(d_A kron d_G) (Q_A kron Q_G)^T, so vec(V) = (A kron G + damping I)^-1 vec(dW)
-    exactly: the damping is added to each eigenvalue product (not factored Tikhonov)."""
+    exactly: the damping is added to each eigenvalue product (not factored Tikhonov).
+    power=1 multiplies instead: (A kron G + damping I) vec(dW), the Fisher product of a step."""
     (d_a, q_a), (d_g, q_g) = eigen_a, eigen_g
     rotated = q_g.T @ grad @ q_a
-    return q_g @ (rotated / (d_g[:, None] * d_a[None, :] + damping)) @ q_a.T
+    return q_g @ (rotated * (d_g[:, None] * d_a[None, :] + damping) ** power) @ q_a.T
 
 
 def trust_region_scale(gradient_dot: float, lr: float, kl_clip: float) -> float:
@@ -500,11 +520,6 @@ def trust_region_scale(gradient_dot: float, lr: float, kl_clip: float) -> float:
     if not gradient_dot > 0:  # a zero gradient: nothing to scale
         return 1.0
     return min(1.0, math.sqrt(kl_clip / (lr**2 * gradient_dot)))
-
-
-def quadratic_kl(gradient_dot: float, lr: float, nu: float) -> float:
-    """0.5 (lr nu V)^T F (lr nu V) with F V = dW: the KL the Fisher predicts for the step."""
-    return 0.5 * lr**2 * nu**2 * gradient_dot
 
 
 class KFAC:
@@ -521,8 +536,8 @@ class KFAC:
     The momentum update, buffer = m buffer + nu V and parameter -= lr (1 - m) buffer, moves a
     steady run of equal gradients by lr nu V: the step the trust region bounds."""
 
-    def __init__(self, modules, lr, kl_clip, damping, stat_decay=0.99, momentum=0.9, eigen_every=2):
-        self.lr, self.kl_clip, self.damping = lr, kl_clip, damping
+    def __init__(self, modules, lr, kl_clip, damping, stat_decay=0.99, momentum=0.9, eigen_every=2, cold_steps=0):
+        self.lr, self.kl_clip, self.damping, self.cold_steps = lr, kl_clip, damping, cold_steps
         self.stat_decay, self.momentum, self.eigen_every = stat_decay, momentum, eigen_every
         self.layers = [layer for module in modules for layer in module.modules() if isinstance(layer, nn.Linear)]
         in_layers = {id(p) for layer in self.layers for p in (layer.weight, layer.bias)}
@@ -531,7 +546,7 @@ class KFAC:
         self.momentum_buffers = [torch.zeros_like(p) for p in self.params]
         self.factors: list[tuple[torch.Tensor, torch.Tensor]] = []  # (A, G) per layer, after the first pass
         self.eigenbases: list[tuple[tuple, tuple]] = []  # (eigen(A), eigen(G)) per layer
-        self.fisher_passes = 0
+        self.fisher_passes, self.steps = 0, 0
 
     @contextlib.contextmanager
     def fisher_pass(self):
@@ -567,26 +582,35 @@ class KFAC:
         self.fisher_passes += 1
 
     def step(self, iteration: int = 0) -> dict[str, float]:
-        """One trust-region step from the .grad fields; returns nu and the step's quadratic KL."""
+        """One trust-region step from the .grad fields (the first cold_steps ones plain momentum
+        SGD, V = dW and nu = 1, while the factors settle, as baselines' cold_iter). Returns nu and
+        the quadratic KL 0.5 d^T (F + damping I) d of the step d = lr (1 - m) buffer actually
+        applied, momentum included (with momentum it is not the trust region's bound)."""
+        cold = self.steps < self.cold_steps
         directions = []
-        for layer, (eigen_a, eigen_g) in zip(self.layers, self.eigenbases, strict=True):
+        for index, layer in enumerate(self.layers):
             grad = torch.cat([layer.weight.grad, layer.bias.grad[:, None]], dim=1)  # dW of (W | b)
-            direction = kronecker_precondition(grad, eigen_a, eigen_g, self.damping)
+            direction = grad if cold else kronecker_precondition(grad, *self.eigenbases[index], self.damping)
             directions += [direction[:, :-1], direction[:, -1]]
         directions += [p.grad for p in self.other_params]  # identity Fisher block: V = dW
         gradient_dot = sum((v * p.grad).sum() for v, p in zip(directions, self.params, strict=True))
         check_finite(iteration, natural_gradient=gradient_dot)
-        gradient_dot = gradient_dot.item()
-        nu = trust_region_scale(gradient_dot, self.lr, self.kl_clip)
+        nu = 1.0 if cold else trust_region_scale(gradient_dot.item(), self.lr, self.kl_clip)
         with torch.no_grad():
             for p, v, buffer in zip(self.params, directions, self.momentum_buffers, strict=True):
                 buffer.mul_(self.momentum).add_(v, alpha=nu)
                 p.sub_(buffer, alpha=self.lr * (1.0 - self.momentum))
-        return {"nu": nu, "gradient_dot": gradient_dot, "quadratic_kl": quadratic_kl(gradient_dot, self.lr, nu)}
+            applied = [self.lr * (1.0 - self.momentum) * buffer for buffer in self.momentum_buffers]
+            step_kl = 0.5 * sum((d**2).sum() for d in applied[2 * len(self.layers) :])  # identity blocks
+            for index, bases in enumerate(self.eigenbases):
+                step = torch.cat([applied[2 * index], applied[2 * index + 1][:, None]], dim=1)
+                step_kl += 0.5 * (step * kronecker_precondition(step, *bases, self.damping, power=1)).sum()
+        self.steps += 1
+        return {"nu": nu, "gradient_dot": gradient_dot.item(), "quadratic_kl": float(step_kl)}
 
     def state_dict(self) -> dict:
         """What a resumed run continues from: step size, factors, eigenbases, momentum, pass count."""
-        return {"lr": self.lr, "factors": self.factors, "eigenbases": self.eigenbases,
+        return {"lr": self.lr, "factors": self.factors, "eigenbases": self.eigenbases, "steps": self.steps,
                 "momentum_buffers": self.momentum_buffers, "fisher_passes": self.fisher_passes}  # fmt: skip
 
     def load_state_dict(self, state: dict) -> None:
@@ -595,38 +619,43 @@ class KFAC:
                 return tree.to(self.params[0].device)
             return type(tree)(to_device(item) for item in tree)
 
-        self.lr, self.fisher_passes = state["lr"], state["fisher_passes"]
+        self.lr, self.fisher_passes, self.steps = state["lr"], state["fisher_passes"], state["steps"]
         self.factors, self.eigenbases = to_device(state["factors"]), to_device(state["eigenbases"])
         self.momentum_buffers = to_device(state["momentum_buffers"])
 
 
-def fisher_loss(agent: Agent, obs: torch.Tensor) -> torch.Tensor:
-    """The loss whose per-sample gradients give the Fisher factors (Wu et al. 2017, sec. 3.1):
-    -log pi(a~ | s) of actions a~ sampled from the current policy (detached samples), plus
-    the Gauss-Newton term of the critic, 0.5 (v - (v + e))^2 with e ~ N(0, 1) detached: the
-    Fisher of a unit-variance Gaussian over the value, so that G = E[J J^T] for the critic.
-    Actor and critic are separate networks, so each term reaches only its own layers."""
+def policy_fisher_loss(agent: Agent, obs: torch.Tensor) -> torch.Tensor:
+    """The loss whose per-sample gradients give the policy's Fisher factors (Wu et al. 2017,
+    sec. 3.1): -log pi(a~ | s) of actions a~ sampled now from the current policy. The Fisher is
+    the expected outer product of the score of the model's OWN samples, so neither the
+    rollout's actions nor the advantages enter (Martens & Grosse 2015, sec. 5)."""
     dist = agent.distribution(obs)
-    sampled = dist.sample()
+    return -dist.log_prob(dist.sample()).mean()
+
+
+def value_fisher_loss(agent: Agent, obs: torch.Tensor) -> torch.Tensor:
+    """The critic's Fisher loss of baselines' value function, (v - (v + e))^2 with e ~ N(0, 1)
+    detached: each sample's output gradient is 2e, so G = 4 E[J J^T], a Gauss-Newton matrix of
+    the squared error (v - R)^2 that the critic minimizes."""
     value = agent.value(obs)
-    noisy_target = (value + torch.randn_like(value)).detach()
-    return -dist.log_prob(sampled).mean() + 0.5 * ((value - noisy_target) ** 2).mean()
+    return ((value - (value + torch.randn_like(value)).detach()) ** 2).mean()
 
 
 def adapt_step_size(lr: float, measured_kl: float, kl_target: float) -> float:
-    """The step-size rule of continuous-control ACKTR: shrink after a step that overshot the
-    target KL by 2x, grow after one that stayed below half of it."""
+    """The step-size rule of baselines' acktr_cont.py: shrink after a step that overshot the
+    target KL by 2x, grow after one that stayed below half of it, keep it in [1e-8, 1]."""
     if measured_kl > 2.0 * kl_target:
         lr /= 1.5
     elif measured_kl < 0.5 * kl_target:
         lr *= 1.5
-    return min(max(lr, 1e-4), 10.0)
+    return min(max(lr, 1e-8), 1.0)
 
 
 def check_args(args: Args) -> None:
     """Every setting ACKTR cannot use, as one line (tyro already rejects unknown choices)."""
     check_run_args(args)
-    check_positive(args, "learning_rate", "kl_clip", "value_learning_rate", "value_kl_clip", "damping", "eigen_every")
+    check_positive(args, "learning_rate", "kl_clip", "target_kl", "value_learning_rate", "value_kl_clip", "damping",
+                   "eigen_every")  # fmt: skip
     for name in ("stat_decay", "momentum"):
         if not 0 <= getattr(args, name) < 1:
             raise UsageError(f"--{name.replace('_', '-')} must lie in [0, 1) (got {getattr(args, name)})")
@@ -643,9 +672,11 @@ def train(args: Args) -> dict:
     obs_dim, action_dim = eval_env.observation_space.shape[0], eval_env.action_space.shape[0]
     agent = Agent(obs_dim, action_dim, args).to(device)
     normalizer = Normalizer(obs_dim, args.num_envs, args.gamma)
-    kfac_settings = {name: getattr(args, name) for name in ("damping", "stat_decay", "momentum", "eigen_every")}
-    actor_kfac = KFAC([agent.actor_torso, agent.head], args.learning_rate, args.kl_clip, **kfac_settings)
-    critic_kfac = KFAC([agent.critic], args.value_learning_rate, args.value_kl_clip, **kfac_settings)
+    shared = {"momentum": args.momentum, "eigen_every": args.eigen_every}
+    actor_kfac = KFAC([agent.actor_torso, agent.head], args.learning_rate, args.kl_clip, args.damping,
+                      args.stat_decay, cold_steps=1, **shared)  # fmt: skip
+    # baselines' value function: damping 0.1, statistics decay 0.95, 50 cold SGD steps
+    critic_kfac = KFAC([agent.critic], args.value_learning_rate, args.value_kl_clip, 0.1, 0.95, cold_steps=50, **shared)
     run, start_iteration, global_step, saved = start_run(args, agent, normalizer)
     if saved:
         actor_kfac.load_state_dict(saved["actor"])
@@ -666,13 +697,10 @@ def train(args: Args) -> dict:
         if args.norm_adv:
             advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
 
-        # --- 1. Fisher pass: refresh the Kronecker factors of actor and critic ---
-        # The Fisher is the expected outer product of the score of the model's OWN samples, so
-        # the loss uses actions drawn now from pi, not the rollout's actions or advantages
-        # (Martens & Grosse 2015, sec. 5; Wu et al. 2017, sec. 3.1).
+        # --- 1. Fisher pass: refresh the policy's Kronecker factors ---
         agent.zero_grad()
-        with actor_kfac.fisher_pass(), critic_kfac.fisher_pass():
-            sampled_fisher_loss = fisher_loss(agent, batch.obs)
+        with actor_kfac.fisher_pass():
+            sampled_fisher_loss = policy_fisher_loss(agent, batch.obs)
             check_finite(iteration, fisher_loss=sampled_fisher_loss)
             sampled_fisher_loss.backward()
 
@@ -697,16 +725,17 @@ def train(args: Args) -> dict:
         check_finite(iteration, measured_kl=measured_kl)
         policy_lr = actor_kfac.lr
         if args.adaptive_lr:
-            actor_kfac.lr = adapt_step_size(actor_kfac.lr, measured_kl.item(), args.kl_clip)
+            actor_kfac.lr = adapt_step_size(actor_kfac.lr, measured_kl.item(), args.target_kl)
 
-        # --- 3. critic ---
-        # Gauss-Newton steps on the squared error: the Fisher of N(v, 1), so the trust region
-        # bounds the KL between N(v_old, 1) and N(v_new, 1), i.e. the mean squared value change.
+        # --- 3. critic: Gauss-Newton steps on the squared error, each after its own Fisher pass ---
         critic_step = {"nu": float("nan"), "quadratic_kl": float("nan")}
-        value_loss = 0.5 * ((agent.value(batch.obs) - batch.returns) ** 2).mean()  # logged when no step is taken
+        value_loss = ((agent.value(batch.obs) - batch.returns) ** 2).mean()  # logged when no step is taken
         for _ in range(args.value_iterations):
             agent.zero_grad()
-            value_loss = 0.5 * ((agent.value(batch.obs) - batch.returns) ** 2).mean()
+            with critic_kfac.fisher_pass():
+                value_fisher_loss(agent, batch.obs).backward()
+            agent.zero_grad()
+            value_loss = ((agent.value(batch.obs) - batch.returns) ** 2).mean()
             check_finite(iteration, value_loss=value_loss)
             value_loss.backward()
             critic_step = critic_kfac.step(iteration)
@@ -948,7 +977,7 @@ def record_video(agent: Agent, normalizer: Normalizer, args, run_dir: str) -> No
 # Settings a checkpoint must share with the run that continues it: they shape the networks,
 # the rollouts, or the meaning of the saved statistics.
 CHECKPOINT_KEYS = ("env_id", "num_envs", "num_steps", "gamma", "policy", "num_bins", "tau", "learn_tau", "tau_min",
-                   "tau_max", "unimodal_variant", "hidden_size", "value_hidden_size")  # fmt: skip
+                   "tau_max", "unimodal_variant", "ordinal_variant", "hidden_size", "value_hidden_size")  # fmt: skip
 
 
 def load_checkpoint(path: str, args=None) -> dict:

@@ -12,8 +12,8 @@ every head, since only log_prob and kl_divergence of the head's distribution ent
     x     = F^-1 g                    the natural gradient, by --cg-iters conjugate gradient steps
                                       on products F v = grad (grad KL . v) + damping v
     step  = sqrt(2 max_kl / x^T F x) x     so that the quadratic KL, step^T F step / 2, = max_kl
-    theta = theta_old + shrink^i step      the first i = 0, 1, ... whose measured KL <= max_kl and
-                                           whose L improves; if none, exactly theta_old
+    theta = theta_old + shrink^i step      the first i = 0, 1, ... whose measured KL <= 1.5 max_kl
+                                           and whose L improves; if none, exactly theta_old
 
 The critic is a separate network regressed on the GAE returns with Adam.
 
@@ -83,34 +83,40 @@ class Args:
     unimodal_variant: Literal["poisson", "paper", "released"] = "poisson"
     """poisson: softmax(+h/tau) (correct, unimodal); paper: the printed extra ordinal step;
     released: the per-bin transform of the paper's released code (see README)"""
+    ordinal_variant: Literal["formula", "released"] = "formula"
+    """formula: the ordinal head of Tang & Agrawal's paper; released: the per-bin transform their
+    released code computes instead (see README)"""
     hidden_size: int = 128
     """units in each of the two hidden layers of the policy network (paper: 128)"""
     value_hidden_size: int = 64
     """units in each of the two hidden layers of the value network (paper: 64 for TRPO)"""
 
     # --- TRPO ---
-    # Defaults: the TRPO settings common in the literature (2048 steps per update, 10 CG
-    # iterations with damping 0.1, max KL 0.01, backtracking x0.8 up to 10 times, critic
-    # trained with Adam at lr 1e-3 for several epochs). The paper's values, where it states
-    # them, are in the help texts.
-    num_steps: int = 2048
-    """steps per environment in each rollout, one policy step per rollout (OpenAI baselines' TRPO: 1024)"""
+    # Defaults: OpenAI baselines' trpo_mpi for MuJoCo, the code the paper builds on (1024 steps
+    # per update, lambda 0.98, 10 CG iterations with damping 0.1, max KL 0.01, line search x0.5
+    # up to 10 times accepting a measured KL up to 1.5 max KL, critic 5 epochs of Adam at 1e-3).
+    # The paper's values, where it states them, are in the help texts.
+    num_steps: int = 1024
+    """steps per environment in each rollout, one policy step per rollout"""
     gamma: float = 0.99
     """discount factor (paper: 0.98)"""
-    gae_lambda: float = 0.97
-    """lambda of generalized advantage estimation (the paper does not state it; OpenAI baselines' TRPO: 0.98)"""
+    gae_lambda: float = 0.98
+    """lambda of generalized advantage estimation (the paper does not state it)"""
     norm_adv: bool = True
     """normalize advantages over the whole rollout"""
     max_kl: float = 0.01
-    """trust region: bound on the mean KL(old || new) of one policy step (paper: 0.01 or 0.001)"""
+    """trust region: the full step's quadratic KL; bound on the mean KL(old || new) of one policy
+    step (paper: 0.01 or 0.001)"""
     cg_iters: int = 10
     """conjugate gradient iterations for the natural-gradient direction"""
     cg_damping: float = 0.1
     """damping added to the Fisher matrix: CG solves (F + damping I) x = g"""
-    line_search_shrink: float = 0.8
+    line_search_shrink: float = 0.5
     """backtracking factor of the line search"""
     line_search_max_steps: int = 10
     """step sizes the line search tries before it restores the old policy"""
+    line_search_kl_factor: float = 1.5
+    """the line search accepts a step whose measured KL is at most this many times --max-kl"""
     critic_learning_rate: float = 1e-3
     """Adam learning rate of the critic (paper: 2e-5)"""
     critic_epochs: int = 5
@@ -288,6 +294,14 @@ def ordinal_logits(log_s: torch.Tensor, log_not_s: torch.Tensor) -> torch.Tensor
     return log_s.cumsum(-1) + (cumulative_not[..., -1:] - cumulative_not)
 
 
+def released_logits(log_s: torch.Tensor, log_not_s: torch.Tensor) -> torch.Tensor:
+    """logit_j = (K - j) log s_j + j log(1 - s_j), j = 0..K-1: the released TensorFlow code of
+    Tang & Agrawal (and of the seed paper, a fork of it) sums its mask m[i, j] = [i + j <= K - 1]
+    over the other axis than ordinal_logits' formula needs, so no bin is coupled to another."""
+    bin_index = torch.arange(log_s.shape[-1], dtype=log_s.dtype, device=log_s.device)
+    return (log_s.shape[-1] - bin_index) * log_s + bin_index * log_not_s
+
+
 def log_one_minus_softmax(z: torch.Tensor) -> torch.Tensor:
     """log(1 - softmax(z)) exactly: logsumexp of the other logits minus logsumexp of all.
     (log1p(-p) on a rounded p loses everything once p is within float eps of 1.)"""
@@ -354,17 +368,21 @@ class GibbsHead(DiscreteHead):
 
 
 class OrdinalHead(DiscreteHead):
-    """Ordinal parameterization (Tang & Agrawal 2020): s_j = sigmoid(l_j), logits L_k as in
-    ordinal_logits. Since L_k - L_0 = l_1 + ... + l_k, it is a softmax over a cumulative
-    sum of the network outputs (l_0 has no effect)."""
+    """Ordinal parameterization (Tang & Agrawal 2020): s_j = sigmoid(l_j).
+    formula:  the paper's logits L_k as in ordinal_logits. Since L_k - L_0 = l_1 + ... + l_k,
+              it is a softmax over a cumulative sum of the network outputs (l_0 has no effect).
+    released: what their released code computes instead, released_logits: each bin's logit
+              depends on its own s_j only. Equal scores give logits linear in j, so the mass
+              goes to bin 0 when s > 1/2 (the formula sends it to bin K - 1)."""
 
-    def __init__(self, hidden: int, action_dim: int, num_bins: int):
+    def __init__(self, hidden: int, action_dim: int, num_bins: int, variant: str):
         super().__init__(action_dim, num_bins)
         self.scores = layer_init(nn.Linear(hidden, action_dim * num_bins), std=0.01)
+        self.transform = ordinal_logits if variant == "formula" else released_logits
 
     def logits(self, features: torch.Tensor) -> torch.Tensor:
         scores = self.scores(features).unflatten(-1, (self.action_dim, self.num_bins))
-        return ordinal_logits(F.logsigmoid(scores), F.logsigmoid(-scores))
+        return self.transform(F.logsigmoid(scores), F.logsigmoid(-scores))
 
 
 class UnimodalHead(DiscreteHead):
@@ -377,8 +395,8 @@ class UnimodalHead(DiscreteHead):
     paper:    the printed extra ordinal step (eq. 5) on top of p: softmax of
               sum_{j<=l} log p_j + sum_{j>l} log(1 - p_j). Its successive differences are
               logit(p_l), positive only where p_l > 1/2, so the mode sits at bin 0.
-    released: the per-bin transform of the paper's released code, logit_i =
-              (K - i) log p_i + i log(1 - p_i), with j = 1..K and rate bias 0."""
+    released: the per-bin transform of the paper's released code on p (released_logits),
+              with counts j = 1..K in the pmf and rate bias 0."""
 
     def __init__(self, hidden: int, action_dim: int, num_bins: int, temperature: Temperature, variant: str):
         super().__init__(action_dim, num_bins)
@@ -404,10 +422,7 @@ class UnimodalHead(DiscreteHead):
         if self.variant == "poisson":
             return z
         log_p, log_not_p = z.log_softmax(-1), log_one_minus_softmax(z)
-        if self.variant == "paper":
-            return ordinal_logits(log_p, log_not_p)
-        bin_index = torch.arange(self.num_bins, dtype=z.dtype, device=z.device)
-        return (self.num_bins - bin_index) * log_p + bin_index * log_not_p
+        return (ordinal_logits if self.variant == "paper" else released_logits)(log_p, log_not_p)
 
     def diagnostics(self, features: torch.Tensor) -> dict[str, float]:
         return super().diagnostics(features) | {"poisson_rate": self.poisson_rate(features).mean().item()}
@@ -419,7 +434,7 @@ def make_head(args, hidden: int, action_dim: int) -> nn.Module:
     if args.policy == "beta":
         return BetaHead(hidden, action_dim)
     if args.policy == "ordinal":
-        return OrdinalHead(hidden, action_dim, args.num_bins)
+        return OrdinalHead(hidden, action_dim, args.num_bins, args.ordinal_variant)
     temperature = Temperature(action_dim, resolved_tau(args), args.learn_tau, args.tau_min, args.tau_max)
     if args.policy == "gibbs":
         return GibbsHead(hidden, action_dim, args.num_bins, temperature)
@@ -559,7 +574,7 @@ def line_search(
     full_step: torch.Tensor,
     objective_and_kl: Callable[[], tuple[float, float]],
     max_kl: float,
-    shrink: float = 0.8,
+    shrink: float = 0.5,
     max_steps: int = 10,
 ) -> LineSearchResult:
     """Backtracking line search along full_step: try theta_old + shrink^i full_step for
@@ -584,7 +599,8 @@ def line_search(
 def check_args(args: Args) -> None:
     """Every setting TRPO cannot use, as one line (tyro already rejects unknown choices)."""
     check_run_args(args)
-    check_positive(args, "max_kl", "cg_iters", "line_search_max_steps", "critic_learning_rate", "critic_epochs")
+    check_positive(args, "max_kl", "cg_iters", "line_search_max_steps", "line_search_kl_factor", "critic_learning_rate",
+                   "critic_epochs")  # fmt: skip
     if not args.cg_damping >= 0:  # "not >= 0" also rejects NaN
         raise UsageError(f"--cg-damping must not be negative (got {args.cg_damping})")
     if not 0 < args.line_search_shrink < 1:
@@ -644,8 +660,9 @@ def train(args: Args) -> dict:
         # Both models are only local: the line search measures the true KL and surrogate, and
         # shrinks the step until both hold; if none does, the old policy stays, bit for bit.
         measure = surrogate_and_kl(agent, batch.obs, batch.samples, batch.logprobs, advantages, old_dist)
+        accepted_kl = args.line_search_kl_factor * args.max_kl
         search = line_search(
-            actor_parameters, full_step, measure, args.max_kl, args.line_search_shrink, args.line_search_max_steps
+            actor_parameters, full_step, measure, accepted_kl, args.line_search_shrink, args.line_search_max_steps
         )
         line_search_failures += not search.accepted
 
@@ -902,7 +919,7 @@ def record_video(agent: Agent, normalizer: Normalizer, args, run_dir: str) -> No
 # Settings a checkpoint must share with the run that continues it: they shape the networks,
 # the rollouts, or the meaning of the saved statistics.
 CHECKPOINT_KEYS = ("env_id", "num_envs", "num_steps", "gamma", "policy", "num_bins", "tau", "learn_tau", "tau_min",
-                   "tau_max", "unimodal_variant", "hidden_size", "value_hidden_size")  # fmt: skip
+                   "tau_max", "unimodal_variant", "ordinal_variant", "hidden_size", "value_hidden_size")  # fmt: skip
 
 
 def load_checkpoint(path: str, args=None) -> dict:

@@ -245,6 +245,14 @@ def ordinal_logits(log_s: torch.Tensor, log_not_s: torch.Tensor) -> torch.Tensor
     return log_s.cumsum(-1) + (cumulative_not[..., -1:] - cumulative_not)
 
 
+def released_logits(log_s: torch.Tensor, log_not_s: torch.Tensor) -> torch.Tensor:
+    """logit_j = (K - j) log s_j + j log(1 - s_j), j = 0..K-1: the released TensorFlow code of
+    Tang & Agrawal (and of the seed paper, a fork of it) sums its mask m[i, j] = [i + j <= K - 1]
+    over the other axis than ordinal_logits' formula needs, so no bin is coupled to another."""
+    bin_index = torch.arange(log_s.shape[-1], dtype=log_s.dtype, device=log_s.device)
+    return (log_s.shape[-1] - bin_index) * log_s + bin_index * log_not_s
+
+
 def log_one_minus_softmax(z: torch.Tensor) -> torch.Tensor:
     """log(1 - softmax(z)) exactly: logsumexp of the other logits minus logsumexp of all.
     (log1p(-p) on a rounded p loses everything once p is within float eps of 1.)"""
@@ -311,17 +319,21 @@ class GibbsHead(DiscreteHead):
 
 
 class OrdinalHead(DiscreteHead):
-    """Ordinal parameterization (Tang & Agrawal 2020): s_j = sigmoid(l_j), logits L_k as in
-    ordinal_logits. Since L_k - L_0 = l_1 + ... + l_k, it is a softmax over a cumulative
-    sum of the network outputs (l_0 has no effect)."""
+    """Ordinal parameterization (Tang & Agrawal 2020): s_j = sigmoid(l_j).
+    formula:  the paper's logits L_k as in ordinal_logits. Since L_k - L_0 = l_1 + ... + l_k,
+              it is a softmax over a cumulative sum of the network outputs (l_0 has no effect).
+    released: what their released code computes instead, released_logits: each bin's logit
+              depends on its own s_j only. Equal scores give logits linear in j, so the mass
+              goes to bin 0 when s > 1/2 (the formula sends it to bin K - 1)."""
 
-    def __init__(self, hidden: int, action_dim: int, num_bins: int):
+    def __init__(self, hidden: int, action_dim: int, num_bins: int, variant: str):
         super().__init__(action_dim, num_bins)
         self.scores = layer_init(nn.Linear(hidden, action_dim * num_bins), std=0.01)
+        self.transform = ordinal_logits if variant == "formula" else released_logits
 
     def logits(self, features: torch.Tensor) -> torch.Tensor:
         scores = self.scores(features).unflatten(-1, (self.action_dim, self.num_bins))
-        return ordinal_logits(F.logsigmoid(scores), F.logsigmoid(-scores))
+        return self.transform(F.logsigmoid(scores), F.logsigmoid(-scores))
 
 
 class UnimodalHead(DiscreteHead):
@@ -334,8 +346,8 @@ class UnimodalHead(DiscreteHead):
     paper:    the printed extra ordinal step (eq. 5) on top of p: softmax of
               sum_{j<=l} log p_j + sum_{j>l} log(1 - p_j). Its successive differences are
               logit(p_l), positive only where p_l > 1/2, so the mode sits at bin 0.
-    released: the per-bin transform of the paper's released code, logit_i =
-              (K - i) log p_i + i log(1 - p_i), with j = 1..K and rate bias 0."""
+    released: the per-bin transform of the paper's released code on p (released_logits),
+              with counts j = 1..K in the pmf and rate bias 0."""
 
     def __init__(self, hidden: int, action_dim: int, num_bins: int, temperature: Temperature, variant: str):
         super().__init__(action_dim, num_bins)
@@ -361,10 +373,7 @@ class UnimodalHead(DiscreteHead):
         if self.variant == "poisson":
             return z
         log_p, log_not_p = z.log_softmax(-1), log_one_minus_softmax(z)
-        if self.variant == "paper":
-            return ordinal_logits(log_p, log_not_p)
-        bin_index = torch.arange(self.num_bins, dtype=z.dtype, device=z.device)
-        return (self.num_bins - bin_index) * log_p + bin_index * log_not_p
+        return (ordinal_logits if self.variant == "paper" else released_logits)(log_p, log_not_p)
 
     def diagnostics(self, features: torch.Tensor) -> dict[str, float]:
         return super().diagnostics(features) | {"poisson_rate": self.poisson_rate(features).mean().item()}
@@ -376,7 +385,7 @@ def make_head(args, hidden: int, action_dim: int) -> nn.Module:
     if args.policy == "beta":
         return BetaHead(hidden, action_dim)
     if args.policy == "ordinal":
-        return OrdinalHead(hidden, action_dim, args.num_bins)
+        return OrdinalHead(hidden, action_dim, args.num_bins, args.ordinal_variant)
     temperature = Temperature(action_dim, resolved_tau(args), args.learn_tau, args.tau_min, args.tau_max)
     if args.policy == "gibbs":
         return GibbsHead(hidden, action_dim, args.num_bins, temperature)
@@ -420,7 +429,7 @@ def make_actors(label: str, num_bins: int | None, args: Args, log_std: float | N
     make_head), in float64 so that the exact moments are exact to ~1e-16; and their parameters, stacked."""
     policy, _, variant = label.partition("-")
     fields = SimpleNamespace(policy=policy, num_bins=num_bins, tau={"unimodal": args.unimodal_tau, "gibbs": args.gibbs_tau}.get(policy),
-                             learn_tau=False, tau_min=1.5, tau_max=3.0, unimodal_variant=variant or "poisson")  # fmt: skip
+                             learn_tau=False, tau_min=1.5, tau_max=3.0, unimodal_variant=variant or "poisson", ordinal_variant="formula")  # fmt: skip
     obs_dim, hidden, actors = args.obs_dim, args.hidden_size, []
     for seed in range(args.seed, args.seed + args.num_inits):
         torch.manual_seed(seed)

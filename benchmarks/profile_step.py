@@ -1,11 +1,14 @@
-"""Where a PPO iteration's time goes: the per-step cost of the policy and value networks in the
-rollout, and the cost of one PPO minibatch step, for the gaussian and the unimodal heads.
+"""Where a PPO iteration's time goes: the per-step cost of acting in the rollout, the batched
+log-probability and value pass after it, and the cost of one PPO minibatch step (eager, and
+with --compile compiled too), for the gaussian and the unimodal heads.
 
 Figures in microseconds (best of several repeats, one torch thread); compare them with the
-MuJoCo step itself (benchmarks/speed.py's raw rate).
+MuJoCo step itself (benchmarks/speed.py's raw rate). To see an older version beside this one,
+run the same command in a checkout of it (e.g. a git worktree).
 
 Usage:
-    python benchmarks/profile_step.py --env-id Hopper-v4
+    python benchmarks/profile_step.py --env-id Humanoid-v4
+    python benchmarks/profile_step.py --env-id Humanoid-v4 --compile
 """
 
 import sys
@@ -27,6 +30,8 @@ class Args:
     """environment whose observation and action sizes are used"""
     repeats: int = 2000
     """calls per rollout measurement"""
+    compile: bool = False
+    """also time the minibatch step with the loss compiled (takes 10-30 s to compile)"""
 
 
 def microseconds(function, repeats: int) -> float:
@@ -40,39 +45,50 @@ def microseconds(function, repeats: int) -> float:
     return best
 
 
-def profile(policy: str, obs_dim: int, action_dim: int, repeats: int) -> None:
+def profile(policy: str, obs_dim: int, action_dim: int, args: Args) -> None:
     torch.manual_seed(0)
-    agent = ppo.Agent(obs_dim, action_dim, ppo.Args(policy=policy))
-    obs = torch.randn(1, obs_dim)
+    ppo_args = ppo.Args(policy=policy)
+    agent = ppo.Agent(obs_dim, action_dim, ppo_args)
+    obs, rollout_obs = torch.randn(1, obs_dim), torch.randn(2048, obs_dim)
     with torch.no_grad():
         dist = agent.distribution(obs)
         sample = dist.sample()
+        rollout_samples = agent.distribution(rollout_obs).sample().float()
         parts = {
-            "distribution": microseconds(lambda: agent.distribution(obs), repeats),
-            "sample": microseconds(lambda: dist.sample(), repeats),
-            "log_prob": microseconds(lambda: dist.log_prob(sample), repeats),
-            "value": microseconds(lambda: agent.value(obs), repeats),
-            "to_unit_action": microseconds(lambda: agent.head.to_unit_action(sample).numpy(), repeats),
+            "distribution": microseconds(lambda: agent.distribution(obs), args.repeats),
+            "sample": microseconds(lambda: dist.sample(), args.repeats),
+            "to_unit_action": microseconds(lambda: agent.head.to_unit_action(sample).numpy(), args.repeats),
         }
-    optimizer = torch.optim.Adam(agent.parameters(), lr=3e-4, eps=1e-5, fused=True)
-    batch_obs = torch.randn(64, obs_dim)
-    with torch.no_grad():
-        batch_samples = agent.distribution(batch_obs).sample()
-        old_logprobs = agent.distribution(batch_obs).log_prob(batch_samples)
 
-    def minibatch_step():
-        dist = agent.distribution(batch_obs)
-        ratio = (dist.log_prob(batch_samples) - old_logprobs).exp()
-        loss = -ratio.mean() + 0.5 * (agent.value(batch_obs) ** 2).mean() - 0.0 * dist.entropy().mean()
+        def batched_pass():  # what compute_gae adds for a 2048-step rollout
+            agent.distribution(rollout_obs).log_prob(rollout_samples), agent.value(rollout_obs)
+
+        batched = microseconds(batched_pass, 20) / 2048
+    optimizer = torch.optim.Adam(agent.parameters(), lr=3e-4, eps=1e-5, fused=True)
+    minibatch = (rollout_obs[:64], rollout_samples[:64], torch.randn(64), torch.randn(64), torch.randn(64))
+    with torch.no_grad():
+        old_logprobs = agent.distribution(minibatch[0]).log_prob(minibatch[1])
+    minibatch = (minibatch[0], minibatch[1], old_logprobs, *minibatch[2:])
+
+    def minibatch_step(loss_function):
+        loss = loss_function(agent, *minibatch, torch.zeros(64), ppo_args)[0]
         optimizer.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(agent.parameters(), 0.5, foreach=True)
         optimizer.step()
 
-    minibatch = microseconds(minibatch_step, max(repeats // 10, 20))
+    steps = {"eager": microseconds(lambda: minibatch_step(ppo.ppo_loss), max(args.repeats // 10, 20))}
+    if args.compile:
+        compiled = ppo.compiled(ppo.ppo_loss, True)
+        start = time.perf_counter()
+        minibatch_step(compiled)
+        print(f"{policy:9s} compilation: {time.perf_counter() - start:.1f} s")
+        steps["compiled"] = microseconds(lambda: minibatch_step(compiled), max(args.repeats // 10, 20))
     rollout = " + ".join(f"{name} {value:.0f}" for name, value in parts.items())
-    print(f"{policy:9s} per rollout step: {sum(parts.values()):.0f} us ({rollout})")
-    print(f"{policy:9s} per minibatch step (64 samples): {minibatch / 1000:.2f} ms")
+    print(f"{policy:9s} per rollout step: {sum(parts.values()):.0f} us ({rollout}), "
+          f"then {batched:.1f} us per step for the batched log-prob and value pass")  # fmt: skip
+    timed = ", ".join(f"{name} {value / 1000:.2f} ms" for name, value in steps.items())
+    print(f"{policy:9s} per minibatch step (64 samples): {timed}")
 
 
 def main() -> None:
@@ -81,7 +97,7 @@ def main() -> None:
     env = gym.make(args.env_id)
     obs_dim, action_dim = env.observation_space.shape[0], env.action_space.shape[0]
     for policy in ("gaussian", "unimodal"):
-        profile(policy, obs_dim, action_dim, args.repeats)
+        profile(policy, obs_dim, action_dim, args)
 
 
 if __name__ == "__main__":

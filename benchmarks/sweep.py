@@ -49,7 +49,10 @@ class Cell:
     total_timesteps: int
     num_bins: int = 11
     variant: str = "poisson"
+    """--unimodal-variant of a unimodal run; an ordinal run's --ordinal-variant (formula unless released)"""
     learn_tau: bool = False
+    num_envs: int = 1
+    """environments stepped in one process; each takes 2048 / num_envs steps per update"""
 
     @property
     def label(self) -> str:
@@ -57,13 +60,19 @@ class Cell:
         name = self.policy
         if self.policy == "unimodal":
             name += f" ({self.variant}{', learned tau' if self.learn_tau else ''})"
+        if self.policy == "ordinal" and self.variant == "released":
+            name += " (released)"
+        if self.num_envs > 1:
+            name += f", {self.num_envs} envs"
         return name
 
     @property
     def run_id(self) -> str:
         variant = f"-{self.variant}" if self.policy == "unimodal" else ""
+        variant += "-released" if self.policy == "ordinal" and self.variant == "released" else ""
         tau = "-learn-tau" if self.learn_tau else ""
-        return f"{self.script}__{self.env_id}__{self.policy}{variant}{tau}__K{self.num_bins}__{self.total_timesteps}__s{self.seed}"
+        envs = f"__E{self.num_envs}" if self.num_envs > 1 else ""
+        return f"{self.script}__{self.env_id}__{self.policy}{variant}{tau}__K{self.num_bins}__{self.total_timesteps}{envs}__s{self.seed}"
 
     def command(self) -> list[str]:
         command = [sys.executable, str(ROOT / f"{self.script}_unimodal.py"), "--env-id", self.env_id]
@@ -73,8 +82,12 @@ class Cell:
             command += ["--num-bins", str(self.num_bins)]
         if self.policy == "unimodal":
             command += ["--unimodal-variant", self.variant]
+        if self.policy == "ordinal" and self.variant == "released":
+            command += ["--ordinal-variant", "released"]
         if self.learn_tau:
             command += ["--learn-tau"]
+        if self.num_envs > 1:
+            command += ["--num-envs", str(self.num_envs), "--num-steps", str(2048 // self.num_envs)]
         # a checkpoint every 10 iterations: a sweep stopped with Ctrl-C (or killed) continues
         # the run from its last checkpoint rather than from step 0 (with fresh episodes)
         command += ["--save-model", "--save-every", "10"]
@@ -99,12 +112,28 @@ def grid() -> list[Cell]:
         for learn_tau in (False, True):
             cells += [Cell("unimodal-variants", "ppo", "Hopper-v4", "unimodal", seed, 300_000, variant=variant,
                            learn_tau=learn_tau) for seed in SEEDS]  # fmt: skip
+    # does --num-envs 8 (the long-run setting) change what PPO learns? the 1-env rows are ppo-heads'
+    for policy in ("gaussian", "unimodal"):
+        for num_envs in (1, 8):
+            cells += [
+                Cell("ppo-num-envs", "ppo", "Hopper-v4", policy, seed, 300_000, num_envs=num_envs) for seed in SEEDS
+            ]
+    # the defaults of every script learn InvertedPendulum, on seeds the learning tests do not use
+    for script, steps, policies in (("ppo", 50_000, ["unimodal"]), ("trpo", 100_000, ["gaussian", "unimodal"]),
+                                    ("acktr", 100_000, ["gaussian", "unimodal"])):  # fmt: skip
+        for policy in policies:
+            cells += [
+                Cell("inverted-pendulum", script, "InvertedPendulum-v4", policy, seed, steps) for seed in (4, 5, 6)
+            ]
     return cells
 
 
 @dataclass
 class Args:
-    groups: list[str] = field(default_factory=lambda: ["ppo-heads", "trpo-acktr", "unimodal-variants", "ppo-humanoid"])
+    groups: list[str] = field(
+        default_factory=lambda: ["ppo-heads", "trpo-acktr", "unimodal-variants", "ppo-humanoid", "ppo-num-envs",
+                                 "inverted-pendulum"]
+    )  # fmt: skip
     """groups of the grid to run, in this order"""
     workers: int = 2
     """runs in parallel, each a separate process with one torch thread"""
@@ -182,6 +211,7 @@ def run_cell(cell: Cell) -> str:
         "finished": time.strftime("%Y-%m-%d %H:%M"),
         "episodic_return": learning_curve(scalars, "charts/episodic_return"),
         "eval_return": learning_curve(scalars, "eval/episodic_return"),
+        "end_bin_mode_share": learning_curve(scalars, "head/end_bin_mode_share"),
         "final_head": final_scalars(scalars),
     }
     RECORDS.mkdir(parents=True, exist_ok=True)
@@ -199,6 +229,7 @@ def aggregate(cells: list[Cell]) -> None:
     """RESULTS.md: one table per group, mean and std over seeds of the final deterministic
     evaluation return and of steps/s; plus learning-curve PNGs when matplotlib is present."""
     records = {record["run_id"]: record for record in load_records()}
+    plot_curves(cells, records)
     lines = [
         "# Results",
         "",
@@ -206,7 +237,8 @@ def aggregate(cells: list[Cell]) -> None:
         "",
     ]
     lines += [
-        "Final return: deterministic evaluation (10 episodes) at the end of each run, mean +- std over seeds.",
+        "Final return: deterministic evaluation (10 episodes) at the end of each run, mean +- sample standard",
+        "deviation (ddof 1) over seeds; then each seed's value, in seed order.",
         "Training return: the stochastic policy's episodes in the last 1 % of each run's steps (the last",
         "point of its learning curve), mean over seeds.",
         "Steps/s as measured inside the sweep, where --workers runs share the machine (benchmarks/speed.py",
@@ -218,9 +250,12 @@ def aggregate(cells: list[Cell]) -> None:
         example = (
             " ".join(group_cells[0].command()[1:]).replace(str(ROOT) + "/", "").replace(str(RUNS), "benchmarks/runs")
         )
-        lines += [f"## {group}", "", f"Each run, e.g.: `python {example}` (seeds {', '.join(map(str, SEEDS))}).", ""]
-        lines += ["| script | env | head | K | steps | seeds done | final return | training return | steps/s |"]
-        lines += ["|---|---|---|---|---|---|---|---|---|"]
+        seeds = ", ".join(map(str, sorted({cell.seed for cell in group_cells})))
+        lines += [f"## {group}", "", f"Each run, e.g.: `python {example}` (seeds {seeds}).", ""]
+        lines += [
+            "| script | env | head | K | steps | seeds done | final return | per seed | training return | steps/s |"
+        ]
+        lines += ["|---|---|---|---|---|---|---|---|---|---|"]
         rows = {}
         for cell in group_cells:
             rows.setdefault((cell.script, cell.env_id, cell.label, cell.num_bins, cell.total_timesteps), []).append(
@@ -230,17 +265,22 @@ def aggregate(cells: list[Cell]) -> None:
             done = [records[cell.run_id] for cell in row_cells if cell.run_id in records]
             returns = [record["final_eval_mean"] for record in done]
             speed = [record["steps_per_second"] for record in done]
-            result = f"{np.mean(returns):.0f} +- {np.std(returns):.0f}" if len(returns) > 1 else "-"
+            result = f"{np.mean(returns):.0f} +- {np.std(returns, ddof=1):.0f}" if len(returns) > 1 else "-"
             if len(returns) == 1:
                 result = f"{returns[0]:.0f} (one seed)"
+            per_seed = ", ".join(f"{value:.0f}" for value in returns) or "-"
             rate = f"{np.mean(speed):.0f}" if speed else "-"
             last = [record["episodic_return"][-1][1] for record in done if record["episodic_return"]]
             training = f"{np.mean(last):.0f}" if last else "-"
             k = num_bins if label.split()[0] in ("gibbs", "ordinal", "unimodal") else "-"
             lines.append(
-                f"| {script} | {env_id} | {label} | {k} | {steps:,} | {len(done)}/{len(row_cells)} | {result} | {training} | {rate} |"
+                f"| {script} | {env_id} | {label} | {k} | {steps:,} | {len(done)}/{len(row_cells)} | {result} | {per_seed} | {training} | {rate} |"
             )
         lines.append("")
+        for env_id in dict.fromkeys(cell.env_id for cell in group_cells):  # the plots of plot_curves
+            for figure in (f"curves_{group}_{env_id}.png", f"end_bin_share_{group}_{env_id}.png"):
+                if (BENCHMARKS / figure).exists():
+                    lines += [f"![{figure[:-4]}]({figure})", ""]
     machines = sorted({record["machine"] for record in records.values()})
     lines += [f"Machines: {'; '.join(machines) or 'none yet'}.", ""]
     # the reading of the tables is written by hand (benchmarks/reading.md) and copied in as it
@@ -250,7 +290,6 @@ def aggregate(cells: list[Cell]) -> None:
         lines += [reading.read_text().rstrip(), ""]
     (BENCHMARKS / "RESULTS.md").write_text("\n".join(lines))
     print(f"wrote {BENCHMARKS / 'RESULTS.md'} from {len(records)} records")
-    plot_curves(cells, records)
 
 
 def plot_curves(cells: list[Cell], records: dict) -> None:
@@ -262,29 +301,35 @@ def plot_curves(cells: list[Cell], records: dict) -> None:
     except ImportError:
         print("learning-curve plots skipped: matplotlib is not installed (pip install -r requirements-bench.txt)")
         return
+    # the training return of every row, and the end-bin mode share of the discrete heads (the
+    # share of states whose modal bin is -1 or +1: near 1 means bang-bang control)
+    figures = (("episodic_return", "training episode return", "curves"),
+               ("end_bin_mode_share", "end-bin mode share", "end_bin_share"))  # fmt: skip
     for group in dict.fromkeys(cell.group for cell in cells):
         for env_id in dict.fromkeys(cell.env_id for cell in cells if cell.group == group):
-            figure, axis = plt.subplots(figsize=(7, 4.5))
-            rows = {}
-            for cell in cells:
-                if cell.group == group and cell.env_id == env_id and cell.run_id in records:
-                    rows.setdefault(f"{cell.script} {cell.label}", []).append(records[cell.run_id]["episodic_return"])
-            for label, curves in rows.items():
-                grid_steps = np.linspace(0, max(curve[-1][0] for curve in curves), 100)
-                values = np.array([np.interp(grid_steps, *zip(*curve, strict=True)) for curve in curves])
-                mean, spread = values.mean(0), values.std(0)
-                axis.plot(grid_steps, mean, label=f"{label} ({len(curves)} seeds)")
-                axis.fill_between(grid_steps, mean - spread, mean + spread, alpha=0.2)
-            if not rows:
+            for key, ylabel, prefix in figures:
+                rows = {}
+                for cell in cells:
+                    record = records.get(cell.run_id)
+                    if cell.group == group and cell.env_id == env_id and record and record.get(key):
+                        rows.setdefault(f"{cell.script} {cell.label}", []).append(record[key])
+                if not rows:
+                    continue
+                figure, axis = plt.subplots(figsize=(7, 4.5))
+                for label, curves in rows.items():
+                    grid_steps = np.linspace(0, max(curve[-1][0] for curve in curves), 100)
+                    values = np.array([np.interp(grid_steps, *zip(*curve, strict=True)) for curve in curves])
+                    mean = values.mean(0)
+                    spread = values.std(0, ddof=1) if len(curves) > 1 else np.zeros_like(mean)
+                    axis.plot(grid_steps, mean, label=f"{label} ({len(curves)} seeds)")
+                    axis.fill_between(grid_steps, mean - spread, mean + spread, alpha=0.2)
+                axis.set_xlabel("environment steps")
+                axis.set_ylabel(ylabel)
+                axis.set_title(f"{group}: {env_id} (mean +- sample std over seeds)")
+                axis.legend(fontsize=8)
+                figure.tight_layout()
+                figure.savefig(BENCHMARKS / f"{prefix}_{group}_{env_id}.png", dpi=100)
                 plt.close(figure)
-                continue
-            axis.set_xlabel("environment steps")
-            axis.set_ylabel("training episode return")
-            axis.set_title(f"{group}: {env_id} (mean +- std over seeds)")
-            axis.legend(fontsize=8)
-            figure.tight_layout()
-            figure.savefig(BENCHMARKS / f"curves_{group}_{env_id}.png", dpi=100)
-            plt.close(figure)
 
 
 def write_slurm(path: str, cells: list[Cell], groups: list[str]) -> None:

@@ -38,7 +38,8 @@ def fisher_pass(agent: acktr.Agent, obs: torch.Tensor, *optimizers: acktr.KFAC) 
     with contextlib.ExitStack() as stack:
         for optimizer in optimizers:
             stack.enter_context(optimizer.fisher_pass())
-        acktr.fisher_loss(agent, obs).backward()
+        # actor and critic are separate networks: each term reaches only its own layers
+        (acktr.policy_fisher_loss(agent, obs) + acktr.value_fisher_loss(agent, obs)).backward()
 
 
 def same(a, b) -> bool:
@@ -161,11 +162,53 @@ def test_trust_region_scale_and_step_size_rule():
     assert acktr.trust_region_scale(0.0, 0.1, 1e-3) == 1.0
     assert acktr.trust_region_scale(1e-6, 0.1, 1e-3) == 1.0
     assert acktr.trust_region_scale(4.0, 1.0, 1e-2) == pytest.approx(0.05)
-    assert acktr.quadratic_kl(4.0, 1.0, 0.05) == pytest.approx(1e-2 / 2)
     assert acktr.adapt_step_size(0.3, measured_kl=0.01, kl_target=0.002) == pytest.approx(0.2)
     assert acktr.adapt_step_size(0.2, measured_kl=0.0001, kl_target=0.002) == pytest.approx(0.3)
     assert acktr.adapt_step_size(0.2, measured_kl=0.002, kl_target=0.002) == 0.2
-    assert acktr.adapt_step_size(9.0, measured_kl=0.0, kl_target=0.002) == 10.0  # kept in [1e-4, 10]
+    assert acktr.adapt_step_size(0.9, measured_kl=0.0, kl_target=0.002) == 1.0  # kept in [1e-8, 1]
+    assert acktr.adapt_step_size(1e-8, measured_kl=1.0, kl_target=0.002) == 1e-8
+
+
+def test_logged_kl_is_that_of_the_applied_momentum_step():
+    """With momentum the applied step is lr (1 - m) buffer, not lr nu V: the logged quadratic KL is
+    0.5 d^T (F + damping I) d of the actual parameter change d (dense Fisher), at each of two steps.
+    At the first step it is (1 - m)^2 = 1/100 of the trust region's bound for m = 0.9."""
+    torch.manual_seed(2)
+    agent = small_agent("gaussian").double()
+    optimizer = acktr.KFAC([agent.actor_torso, agent.head], lr=10.0, kl_clip=1e-3, damping=1e-2, eigen_every=1)
+    for step in range(2):
+        obs = torch.randn(128, 5, dtype=torch.float64)
+        fisher_pass(agent, obs, optimizer)
+        agent.zero_grad()
+        dist = agent.distribution(obs)
+        (-(torch.randn(128, dtype=torch.float64) * dist.log_prob(dist.sample())).mean()).backward()
+        before = [p.detach().clone() for p in optimizer.params]
+        info = optimizer.step()
+        deltas = [p.detach() - b for p, b in zip(optimizer.params, before, strict=True)]
+        kl_of_step = 0.5 * (deltas[-1] ** 2).sum()
+        for index in range(len(optimizer.layers)):
+            delta = column_major_vec(torch.cat([deltas[2 * index], deltas[2 * index + 1][:, None]], 1))
+            kl_of_step += 0.5 * delta @ kronecker_fisher(optimizer, index, 1e-2) @ delta
+        assert info["quadratic_kl"] == pytest.approx(float(kl_of_step), rel=1e-6)
+        if step == 0:
+            assert info["nu"] < 1 and info["quadratic_kl"] == pytest.approx(0.01 * 1e-3 / 2, rel=1e-6)
+
+
+def test_cold_steps_are_plain_momentum_sgd():
+    torch.manual_seed(0)
+    layer = nn.Linear(4, 3).double()
+    optimizer = acktr.KFAC([layer], lr=0.1, kl_clip=1e-9, damping=1e-2, momentum=0.9, cold_steps=1)
+    x = torch.randn(16, 4, dtype=torch.float64)
+    with optimizer.fisher_pass():
+        (layer(x) ** 2).mean().backward()
+    layer.zero_grad()
+    (layer(x) ** 2).mean().backward()
+    expected = layer.weight.detach() - 0.1 * (1 - 0.9) * layer.weight.grad
+    assert optimizer.step()["nu"] == 1.0  # no trust region while cold, however small kl_clip
+    torch.testing.assert_close(layer.weight.detach(), expected)
+    layer.zero_grad()
+    (layer(x) ** 2).mean().backward()
+    assert optimizer.step()["nu"] < 1.0  # warm: preconditioned and inside the tiny trust region
 
 
 def test_kfac_state_dict_round_trip():
@@ -267,6 +310,7 @@ def test_resume_continues_from_the_saved_state(tmp_path, monkeypatch):
     ("settings", "fragment"),
     [
         (dict(kl_clip=0.0), "--kl-clip must be positive"),
+        (dict(target_kl=-0.1), "--target-kl must be positive"),
         (dict(value_kl_clip=float("nan")), "--value-kl-clip must be positive"),
         (dict(damping=-1.0), "--damping must be positive"),
         (dict(learning_rate=0.0), "--learning-rate must be positive"),

@@ -18,7 +18,7 @@ OBS_DIM, ACTION_DIM, BATCH = 7, 3, 16
 # (policy, unimodal variant, learn tau): every head and every unimodal variant
 HEADS = ("gaussian", "gaussian-tanh", "beta", "gibbs", "ordinal", "unimodal")
 CONFIGS = [(policy, "poisson", False) for policy in HEADS]
-CONFIGS += [("unimodal", "paper", False), ("unimodal", "released", False)]
+CONFIGS += [("unimodal", "paper", False), ("unimodal", "released", False), ("ordinal", "released", False)]
 CONFIGS += [("unimodal", "poisson", True), ("gibbs", "poisson", True)]
 IDS = [f"{policy}-{variant}{'-learn-tau' if learn else ''}" for policy, variant, learn in CONFIGS]
 
@@ -33,7 +33,8 @@ def head_args(policy, variant="poisson", learn_tau=False, num_bins=5, tau=None, 
         learn_tau=learn_tau,
         tau_min=1.5,
         tau_max=3.0,
-        unimodal_variant=variant,
+        unimodal_variant="poisson" if policy == "ordinal" else variant,
+        ordinal_variant="released" if policy == "ordinal" and variant == "released" else "formula",
         hidden_size=hidden_size,
         value_hidden_size=hidden_size,
     )
@@ -302,3 +303,41 @@ def test_gumbel_max_sampling_draws_the_categorical_probabilities():
     standard_error = (probs * (1 - probs) / draws).sqrt()
     assert ((counts / draws - probs).abs() <= 5 * standard_error + 1e-12).all(), (counts / draws, probs)
     assert dist.sample((7,)).shape == (7, 3)
+
+
+def ordinal_head_with_scores(scores, variant, num_bins=11):
+    """An ordinal head whose network outputs l_j are `scores` (one row per action dimension)."""
+    head = ppo.make_head(head_args("ordinal", variant, num_bins=num_bins), 4, len(scores))
+    with torch.no_grad():
+        head.scores.weight.zero_()
+        head.scores.bias.copy_(torch.tensor(scores, dtype=torch.float32).flatten())
+    return head, torch.zeros(1, 4)
+
+
+def test_released_ordinal_is_the_mask_tiled_along_the_other_axis():
+    """A transcription of the released code's construction, the mask m[i, j] = [i + j <= K - 1]
+    applied to log s and log(1 - s) and summed over i, gives the released head's distribution."""
+    num_bins, scores = 7, torch.randn(3, 7, generator=torch.Generator().manual_seed(0)) * 2
+    head, features = ordinal_head_with_scores(scores.tolist(), "released", num_bins)
+    index = torch.arange(num_bins)
+    mask = (index[:, None] + index[None, :] <= num_bins - 1).float()  # rows i, columns j
+    s = torch.sigmoid(scores).unsqueeze(-2)  # (dimension, 1, j), tiled over the rows i
+    transcribed = (mask * s.log() + (1 - mask) * (1 - s).log()).sum(-2)
+    with torch.no_grad():
+        torch.testing.assert_close(head(features).base_dist.probs[0], torch.softmax(transcribed, -1))
+
+
+def test_ordinal_variants_agree_at_initialization_and_part_for_equal_scores():
+    """Both start near uniform (scores ~ 0); for equal scores l > 0 (s > 1/2) the formula puts the
+    mode on the last bin, the released transform on bin 0, and the other way round for l < 0."""
+    torch.manual_seed(0)
+    for variant in ("formula", "released"):
+        agent = ppo.Agent(OBS_DIM, ACTION_DIM, head_args("ordinal", variant, num_bins=11))
+        probs = agent.distribution(observations()).base_dist.probs
+        assert (probs - 1 / 11).abs().max() < 0.02, (variant, probs)
+    for score, formula_mode, released_mode in ((1.0, 10, 0), (-1.0, 0, 10)):
+        modes = {}
+        for variant in ("formula", "released"):
+            head, features = ordinal_head_with_scores([[score] * 11], variant)
+            modes[variant] = int(head(features).base_dist.probs[0, 0].argmax())
+        assert modes == {"formula": formula_mode, "released": released_mode}, (score, modes)

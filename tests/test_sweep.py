@@ -35,9 +35,16 @@ def test_grid_is_the_promised_one():
     assert count("trpo-acktr") == 2 * 2 * 3 and count("trpo-acktr", env_id="Hopper-v4") == 12
     assert count("unimodal-variants") == 3 * 2 * 3 and count("unimodal-variants", learn_tau=True) == 9
     assert count("ppo-humanoid", total_timesteps=1_000_000, env_id="Humanoid-v4") == 9
-    assert {cell.seed for cell in cells} == set(sweep.SEEDS) == {1, 2, 3}
-    # the fixed-tau poisson run is in two groups and runs once
-    assert len(unique) == len(cells) - 3
+    assert count("inverted-pendulum") == 5 * 3 and {c.seed for c in cells if c.group == "inverted-pendulum"} == {
+        4,
+        5,
+        6,
+    }
+    assert {cell.seed for cell in cells if cell.group != "inverted-pendulum"} == set(sweep.SEEDS) == {1, 2, 3}
+    # 1 and 8 environments for two heads; the 1-env runs are those of ppo-heads
+    assert count("ppo-num-envs") == 2 * 2 * 3 and count("ppo-num-envs", num_envs=8) == 6
+    # the fixed-tau poisson run is in two groups and runs once, and so are the 1-env runs of ppo-num-envs
+    assert len(unique) == len(cells) - 3 - 6
 
 
 def test_command_continues_from_a_checkpoint(sandbox):
@@ -49,6 +56,15 @@ def test_command_continues_from_a_checkpoint(sandbox):
     checkpoint.parent.mkdir(parents=True)
     checkpoint.write_bytes(b"")
     assert cell.command()[-2:] == ["--resume", str(checkpoint)]
+    released = sweep.Cell("ppo-heads", "ppo", "Hopper-v4", "ordinal", 2, 300_000, variant="released")
+    assert (
+        released.run_id == "ppo__Hopper-v4__ordinal-released__K11__300000__s2"
+        and released.label == "ordinal (released)"
+    )
+    assert released.command()[released.command().index("--ordinal-variant") + 1] == "released"
+    eight = sweep.Cell("ppo-num-envs", "ppo", "Hopper-v4", "gaussian", 1, 300_000, num_envs=8)
+    assert eight.run_id.endswith("__300000__E8__s1") and eight.label == "gaussian, 8 envs"
+    assert eight.command()[eight.command().index("--num-envs") :][:4] == ["--num-envs", "8", "--num-steps", "256"]
 
 
 def test_a_run_leaves_a_record_and_is_then_skipped(sandbox, monkeypatch):
@@ -78,6 +94,7 @@ def test_aggregate_writes_mean_and_std_over_seeds_and_the_reading(sandbox):
     (sandbox / "reading.md").write_text("## Reading\n\nhand-written\n")
     sweep.aggregate(cells)
     results = (sandbox / "RESULTS.md").read_text()
-    assert "| ppo | Hopper-v4 | gaussian | - | 300,000 | 2/3 | 2000 +- 1000 | 2000 | 500 |" in results
-    assert "| ppo | Hopper-v4 | ordinal | 11 | 300,000 | 0/1 | - | - | - |" in results
+    # the sample standard deviation (ddof 1) of 1000 and 3000 is 1414, and each seed's value follows
+    assert "| ppo | Hopper-v4 | gaussian | - | 300,000 | 2/3 | 2000 +- 1414 | 1000, 3000 | 2000 | 500 |" in results
+    assert "| ppo | Hopper-v4 | ordinal | 11 | 300,000 | 0/1 | - | - | - | - |" in results
     assert results.rstrip().endswith("hand-written")

@@ -270,13 +270,13 @@ def test_line_search_accepts_a_valid_step(policy):
     surrogate_now, kl_now = measure()
     assert kl_now == pytest.approx(result.kl) and kl_now <= max_kl
     moved = nn_vector(parameters) - torch.cat([before[n].reshape(-1) for n in policy_names(agent)])
-    torch.testing.assert_close(moved, 0.8 ** (result.steps - 1) * step)
+    torch.testing.assert_close(moved, 0.5 ** (result.steps - 1) * step)
 
 
 def test_line_search_rejects_a_step_that_breaks_the_kl_bound():
     agent, parameters, step, measure, max_kl = line_search_problem()
     before = snapshot(agent)
-    huge = 1000.0 * step  # even 0.8^9 of it is far outside the trust region
+    huge = 1e5 * step  # even 0.5^9 of it is far outside the trust region
     result = trpo.line_search(parameters, huge, measure, max_kl)
     assert not result.accepted and result.steps == 10 and result.improvement == 0.0
     assert_bit_identical(agent, before)
@@ -399,8 +399,9 @@ def check_one_line(error: pytest.ExceptionInfo) -> None:
         ({"line_search_max_steps": 0}, "--line-search-max-steps must be positive"),
         ({"critic_learning_rate": -1e-3}, "--critic-learning-rate must be positive"),
         ({"critic_epochs": 0}, "--critic-epochs must be positive"),
-        ({"critic_minibatch_size": 0}, "--critic-minibatch-size must lie between 1 and the rollout of 2048 steps"),
-        ({"critic_minibatch_size": 4096}, "--critic-minibatch-size must lie between 1 and the rollout of 2048"),
+        ({"critic_minibatch_size": 0}, "--critic-minibatch-size must lie between 1 and the rollout of 1024 steps"),
+        ({"critic_minibatch_size": 4096}, "--critic-minibatch-size must lie between 1 and the rollout of 1024"),
+        ({"line_search_kl_factor": 0.0}, "--line-search-kl-factor must be positive"),
         ({"num_steps": 64, "critic_minibatch_size": 65}, "--critic-minibatch-size must lie between 1 and the rollout of 64"),
         ({"total_timesteps": 10}, "is below one rollout"),
         ({"policy": "gaussian", "tau": 2.0}, "--tau applies to the gibbs and unimodal heads"),
@@ -443,11 +444,8 @@ def test_ppo_checkpoint_is_refused(tmp_path):
 # Learning (minutes)
 # --------------------------------------------------------------------------------------
 
-# 1024 steps per update (OpenAI baselines' TRPO default for MuJoCo) instead of the default 2048: twice
-# the policy steps in the same budget. With 2048 the unimodal head's deterministic evaluation
-# still swung between about 100 and 1000 late in the run; with 1024 both heads hold 1000
-# from about 40k steps on (seed 1).
-LEARNING = {"env_id": "InvertedPendulum-v4", "total_timesteps": 100_000, "num_steps": 1024, "seed": 1, "eval_every": 0}
+# the defaults (those of OpenAI baselines' trpo_mpi for MuJoCo)
+LEARNING = {"env_id": "InvertedPendulum-v4", "total_timesteps": 100_000, "seed": 1, "eval_every": 0}
 
 
 @pytest.mark.learning
