@@ -31,7 +31,8 @@ the rollout, aiming at a separate, smaller target: lr / 1.5 when it exceeds 2 ta
 lr * 1.5 when it is below target_kl / 2 (kept in [1e-8, 1]). The critic is baselines' value
 function: each update takes --value-iterations steps of the same kind on the squared error,
 each after a fresh Fisher pass (its Fisher is the Gauss-Newton matrix), the first 50 plain SGD.
-All defaults are those of OpenAI baselines' acktr_cont.py and value_functions.py.
+The settings are those of OpenAI baselines' acktr_cont.py and value_functions.py, except three
+defaults, chosen by measurement (README): 1000 steps per update, kl_clip 0.02 and target_kl 0.02.
 
 Usage:
     python acktr_unimodal.py --env-id Hopper-v4 --num-bins 11
@@ -109,8 +110,8 @@ class Args:
     """units in each of the two hidden layers of the value network (paper: 128 for ACKTR)"""
 
     # --- ACKTR ---
-    num_steps: int = 2500
-    """steps per environment in each rollout (continuous-control ACKTR: about 2500 per update)"""
+    num_steps: int = 1000
+    """steps per environment in each rollout (baselines' acktr_cont.py: 2500)"""
     gamma: float = 0.99
     """discount factor (paper: 0.98)"""
     gae_lambda: float = 0.97
@@ -124,12 +125,12 @@ class Args:
     adaptive_lr: bool = True
     """after each update divide the policy step size by 1.5 when the measured KL exceeds
     2 target-kl and multiply it by 1.5 when it is below target-kl / 2 (kept in [1e-8, 1])"""
-    kl_clip: float = 0.01
+    kl_clip: float = 0.02
     """policy trust region: lr^2 nu^2 sum <V, dW> <= kl-clip, so a step's quadratic KL is at most
-    kl-clip / 2 (baselines' K-FAC clip_kl)"""
-    target_kl: float = 0.002
-    """measured KL per update that the step-size adaptation aims at (baselines' desired_kl; the
-    paper's ACKTR KL settings are 0.02 and 0.002)"""
+    kl-clip / 2 (baselines' K-FAC clip_kl: 0.01)"""
+    target_kl: float = 0.02
+    """measured KL per update that the step-size adaptation aims at (the paper's ACKTR KL settings
+    are 0.02 and 0.002; baselines' desired_kl: 0.002)"""
     value_learning_rate: float = 0.001
     """K-FAC step size of the critic (baselines' value function)"""
     value_kl_clip: float = 0.3

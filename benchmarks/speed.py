@@ -28,6 +28,7 @@ import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import tyro
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -47,6 +48,8 @@ class Args:
     """environments per run, each stepping 2048 / num_envs steps per update (for every side)"""
     baseline: str | None = None
     """folder of another checkout whose scripts are measured too, in columns marked 'before'"""
+    repeats: int = 1
+    """measure each script this many times (before and after alternating) and report the median"""
     worker: str | None = None
     """internal: measure one library algorithm (sb3-ppo or sb3-trpo) and print its steps/s"""
     env_id: str = "Hopper-v4"
@@ -136,10 +139,14 @@ def main() -> None:
         sides = [("", ROOT)] + ([(" before", Path(args.baseline).resolve())] if args.baseline else [])
         for script in args.scripts:
             for policy in HEADS:
-                for suffix, root in sides:  # before and after alternate: a drift of the machine hits both
-                    name = f"{script} {policy}{suffix}"
-                    row[name] = script_steps_per_second(root, script, policy, env_id, args.steps, args.num_envs)
-                    print(f"{env_id} {name}: {row[name]:.0f} steps/s", flush=True)
+                rates = {}
+                for _ in range(args.repeats):
+                    for suffix, root in sides:  # before and after alternate: a drift of the machine hits both
+                        name = f"{script} {policy}{suffix}"
+                        rate = script_steps_per_second(root, script, policy, env_id, args.steps, args.num_envs)
+                        rates.setdefault(name, []).append(rate)
+                        print(f"{env_id} {name}: {rate:.0f} steps/s", flush=True)
+                row |= {name: float(np.median(values)) for name, values in rates.items()}
         if have_library:
             for algorithm in ("sb3-ppo", "sb3-trpo"):
                 row[algorithm] = library_steps_per_second(algorithm, env_id, args.steps, args.num_envs)
@@ -148,7 +155,8 @@ def main() -> None:
 
     columns = [key for key in rows[0] if key != "env"]
     print(
-        f"\nsteps/s, {args.steps} steps, {args.num_envs} env(s) x {2048 // args.num_envs} steps per update, 1 torch thread\n"
+        f"\nsteps/s, {args.steps} steps, {args.num_envs} env(s) x {2048 // args.num_envs} steps per update, 1 torch thread, "
+        f"median of {args.repeats} run(s) per script\n"
     )
     print("| env | " + " | ".join(columns) + " |")
     print("|---" * (len(columns) + 1) + "|")

@@ -350,7 +350,8 @@ def test_args_match_ppo():
 
 @pytest.mark.learning
 def test_unimodal_learns_inverted_pendulum(tmp_path):
-    """A random policy scores under 10; the deterministic policy must reach 500 in 100k steps."""
+    """A random policy scores under 10; with the defaults the deterministic policy must reach 500 in
+    100k steps."""
     summary = train_in_process(acktr, tmp_path, env_id="InvertedPendulum-v4", seed=1, total_timesteps=100_000,
-                               num_steps=1000, kl_clip=0.02, eval_every=0, policy="unimodal")  # fmt: skip
+                               eval_every=0, policy="unimodal")  # fmt: skip
     assert summary["final_eval_mean"] >= 500, summary["final_eval_returns"]
