@@ -71,7 +71,7 @@ def profile(policy: str, obs_dim: int, action_dim: int, args: Args) -> None:
     minibatch = (minibatch[0], minibatch[1], old_logprobs, *minibatch[2:])
 
     def minibatch_step(loss_function):
-        loss = loss_function(agent, *minibatch, torch.zeros(64), ppo_args)[0]
+        loss = loss_function(agent, *minibatch, ppo_args)[0]
         optimizer.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(agent.parameters(), 0.5, foreach=True)
