@@ -27,7 +27,7 @@ kl_clip / 2, not kl_clip):
 
 and SGD with momentum m takes it: buffer = m buffer + nu V, W -= lr (1 - m) buffer. After
 each policy step the step size adapts to the KL measured between the old and new policy on
-the rollout, aiming at a separate, smaller target: lr / 1.5 when it exceeds 2 target_kl,
+the rollout, aiming at a separate target: lr / 1.5 when it exceeds 2 target_kl,
 lr * 1.5 when it is below target_kl / 2 (kept in [1e-8, 1]). The critic is baselines' value
 function: each update takes --value-iterations steps of the same kind on the squared error,
 each after a fresh Fisher pass (its Fisher is the Gauss-Newton matrix), the first 50 plain SGD.
