@@ -59,6 +59,24 @@ def kronecker_fisher(optimizer: acktr.KFAC, index: int, damping: float) -> torch
     return fisher + damping * torch.eye(fisher.shape[0], dtype=fisher.dtype)
 
 
+def step_and_dense_kl(agent: acktr.Agent, optimizer: acktr.KFAC) -> tuple[dict, float]:
+    """A Fisher pass and one step on a random policy-gradient loss; returns the step's info and
+    0.5 d^T (A kron G + damping I) d of the actual parameter change d (identity block for log_std)."""
+    obs = torch.randn(128, 5, dtype=torch.float64)
+    fisher_pass(agent, obs, optimizer)
+    agent.zero_grad()
+    dist = agent.distribution(obs)
+    (-(torch.randn(128, dtype=torch.float64) * dist.log_prob(dist.sample())).mean()).backward()
+    before = [p.detach().clone() for p in optimizer.params]
+    info = optimizer.step()
+    deltas = [p.detach() - b for p, b in zip(optimizer.params, before, strict=True)]
+    kl_of_step = 0.5 * (deltas[-1] ** 2).sum()
+    for index in range(len(optimizer.layers)):
+        delta = column_major_vec(torch.cat([deltas[2 * index], deltas[2 * index + 1][:, None]], 1))
+        kl_of_step += 0.5 * delta @ kronecker_fisher(optimizer, index, optimizer.damping) @ delta
+    return info, float(kl_of_step)
+
+
 # ----------------------------------------------------------------------------- K-FAC math
 
 
@@ -137,23 +155,12 @@ def test_scaled_step_respects_the_trust_region(lr):
     agent = small_agent("gaussian").double()
     optimizer = acktr.KFAC([agent.actor_torso, agent.head], lr=lr, kl_clip=kl_clip, damping=1e-2, momentum=0.0)
     assert [tuple(p.shape) for p in optimizer.other_params] == [(2,)]  # log_std: plain gradient
-    obs = torch.randn(128, 5, dtype=torch.float64)
-    fisher_pass(agent, obs, optimizer)
-    agent.zero_grad()
-    dist = agent.distribution(obs)
-    (-(torch.randn(128, dtype=torch.float64) * dist.log_prob(dist.sample())).mean()).backward()
-    before = [p.detach().clone() for p in optimizer.params]
-    info = optimizer.step()
+    info, kl_of_step = step_and_dense_kl(agent, optimizer)
     assert info["quadratic_kl"] <= kl_clip / 2 * (1 + 1e-9)
     assert lr**2 * info["nu"] ** 2 * info["gradient_dot"] <= kl_clip * (1 + 1e-9)
     # the same number from the actual parameter change and the dense (A kron G + damping I)
-    deltas = [p.detach() - b for p, b in zip(optimizer.params, before, strict=True)]
-    kl_of_step = 0.5 * (deltas[-1] ** 2).sum()  # identity block of log_std
-    for index in range(len(optimizer.layers)):
-        delta = column_major_vec(torch.cat([deltas[2 * index], deltas[2 * index + 1][:, None]], 1))
-        kl_of_step += 0.5 * delta @ kronecker_fisher(optimizer, index, 1e-2) @ delta
-    assert float(kl_of_step) == pytest.approx(info["quadratic_kl"], rel=1e-6)
-    assert float(kl_of_step) <= kl_clip
+    assert kl_of_step == pytest.approx(info["quadratic_kl"], rel=1e-6)
+    assert kl_of_step <= kl_clip
     if lr == 10.0:
         assert info["nu"] < 1.0 and info["quadratic_kl"] == pytest.approx(kl_clip / 2, rel=1e-9)
 
@@ -177,19 +184,8 @@ def test_logged_kl_is_that_of_the_applied_momentum_step():
     agent = small_agent("gaussian").double()
     optimizer = acktr.KFAC([agent.actor_torso, agent.head], lr=10.0, kl_clip=1e-3, damping=1e-2, eigen_every=1)
     for step in range(2):
-        obs = torch.randn(128, 5, dtype=torch.float64)
-        fisher_pass(agent, obs, optimizer)
-        agent.zero_grad()
-        dist = agent.distribution(obs)
-        (-(torch.randn(128, dtype=torch.float64) * dist.log_prob(dist.sample())).mean()).backward()
-        before = [p.detach().clone() for p in optimizer.params]
-        info = optimizer.step()
-        deltas = [p.detach() - b for p, b in zip(optimizer.params, before, strict=True)]
-        kl_of_step = 0.5 * (deltas[-1] ** 2).sum()
-        for index in range(len(optimizer.layers)):
-            delta = column_major_vec(torch.cat([deltas[2 * index], deltas[2 * index + 1][:, None]], 1))
-            kl_of_step += 0.5 * delta @ kronecker_fisher(optimizer, index, 1e-2) @ delta
-        assert info["quadratic_kl"] == pytest.approx(float(kl_of_step), rel=1e-6)
+        info, kl_of_step = step_and_dense_kl(agent, optimizer)
+        assert info["quadratic_kl"] == pytest.approx(kl_of_step, rel=1e-6)
         if step == 0:
             assert info["nu"] < 1 and info["quadratic_kl"] == pytest.approx(0.01 * 1e-3 / 2, rel=1e-6)
 
