@@ -118,8 +118,8 @@ class Args:
     target_kl: float | None = None
     """stop the epochs of an update early once the approximate KL exceeds this"""
     compile: bool = False
-    """torch.compile the minibatch loss (forward and backward): about 20 % faster per update after
-    10-30 s of compilation (see README); falls back to eager mode where compilation fails"""
+    """torch.compile the minibatch loss (forward and backward), after 5-25 s of compilation; its speed-up
+    is measured in README; falls back to eager mode where compilation fails"""
 
     # --- evaluation, checkpoints ---
     eval_every: int = 10
