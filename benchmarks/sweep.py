@@ -99,12 +99,25 @@ class Cell:
 
 def grid() -> list[Cell]:
     cells = []
-    for env_id in ("Hopper-v4", "HalfCheetah-v4"):
+    # the released code's per-bin transform (unimodal and ordinal) beside every head, where the
+    # paper claims its gains (Hopper's released unimodal rows are in unimodal-variants)
+    released = [("unimodal", "released"), ("ordinal", "released")]
+    for env_id in ("Hopper-v4", "HalfCheetah-v4", "Walker2d-v4"):
         for policy in ("gaussian", "gaussian-tanh", "beta", "gibbs", "ordinal", "unimodal"):
             cells += [Cell("ppo-heads", "ppo", env_id, policy, seed, 300_000) for seed in SEEDS]
-    # Humanoid: the better of gibbs and ordinal in the paper's table (5443 vs 4941) is gibbs.
-    for policy in ("gaussian", "unimodal", "gibbs"):
+        for policy, variant in released if env_id != "Hopper-v4" else []:
+            cells += [Cell("ppo-heads", "ppo", env_id, policy, seed, 300_000, variant=variant) for seed in SEEDS]
+    # Humanoid, the paper's headline (unimodal 7072, gibbs 5443, ordinal 4941, gaussian 4886 at
+    # 10M steps): those four heads and both released transforms
+    for policy in ("gaussian", "unimodal", "gibbs", "ordinal"):
         cells += [Cell("ppo-humanoid", "ppo", "Humanoid-v4", policy, seed, 1_000_000) for seed in SEEDS]
+    for policy, variant in released:
+        cells += [
+            Cell("ppo-humanoid", "ppo", "Humanoid-v4", policy, seed, 1_000_000, variant=variant) for seed in SEEDS
+        ]
+    # the released code's own Humanoid budget, with the defaults (README's long-run paragraph)
+    for policy, variant in [("gaussian", "poisson"), ("unimodal", "poisson"), ("unimodal", "released")]:
+        cells += [Cell("humanoid-3m", "ppo", "Humanoid-v4", policy, seed, 3_000_000, variant=variant) for seed in SEEDS]
     for script in ("trpo", "acktr"):
         for policy in ("gaussian", "unimodal"):
             cells += [Cell("trpo-acktr", script, "Hopper-v4", policy, seed, 300_000) for seed in SEEDS]
@@ -132,7 +145,7 @@ def grid() -> list[Cell]:
 class Args:
     groups: list[str] = field(
         default_factory=lambda: ["ppo-heads", "trpo-acktr", "unimodal-variants", "ppo-humanoid", "ppo-num-envs",
-                                 "inverted-pendulum"]
+                                 "inverted-pendulum", "humanoid-3m"]
     )  # fmt: skip
     """groups of the grid to run, in this order"""
     workers: int = 2
@@ -208,10 +221,14 @@ def run_cell(cell: Cell) -> str:
         "steps_per_second": summary["steps_per_second"],
         "wall_time_seconds": summary["wall_time_seconds"],
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.python_version()}",
+        "commit": subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
+        ).stdout.strip(),  # fmt: skip
         "finished": time.strftime("%Y-%m-%d %H:%M"),
         "episodic_return": learning_curve(scalars, "charts/episodic_return"),
         "eval_return": learning_curve(scalars, "eval/episodic_return"),
         "end_bin_mode_share": learning_curve(scalars, "head/end_bin_mode_share"),
+        "modal_mass": learning_curve(scalars, "head/modal_mass"),
         "final_head": final_scalars(scalars),
     }
     RECORDS.mkdir(parents=True, exist_ok=True)

@@ -30,11 +30,14 @@ def test_grid_is_the_promised_one():
     def count(group, **match):
         return len([c for c in cells if c.group == group and all(getattr(c, k) == v for k, v in match.items())])
 
-    # six heads x two envs, two heads x two scripts, three variants x two tau settings, three Humanoid heads
-    assert count("ppo-heads") == 6 * 2 * 3 and count("ppo-heads", total_timesteps=300_000) == 36
+    # six heads x three envs (two released variants more on HalfCheetah and Walker2d), two heads x two
+    # scripts, three variants x two tau settings, six Humanoid heads at 1M and three at 3M
+    assert count("ppo-heads") == (6 * 3 + 2 * 2) * 3 and count("ppo-heads", env_id="Walker2d-v4") == 8 * 3
+    assert count("ppo-heads", variant="released", env_id="Hopper-v4") == 0
     assert count("trpo-acktr") == 2 * 2 * 3 and count("trpo-acktr", env_id="Hopper-v4") == 12
     assert count("unimodal-variants") == 3 * 2 * 3 and count("unimodal-variants", learn_tau=True) == 9
-    assert count("ppo-humanoid", total_timesteps=1_000_000, env_id="Humanoid-v4") == 9
+    assert count("ppo-humanoid", total_timesteps=1_000_000, env_id="Humanoid-v4") == 6 * 3
+    assert count("humanoid-3m", total_timesteps=3_000_000) == 3 * 3
     assert count("inverted-pendulum") == 5 * 3 and {c.seed for c in cells if c.group == "inverted-pendulum"} == {
         4,
         5,
@@ -77,7 +80,7 @@ def test_a_run_leaves_a_record_and_is_then_skipped(sandbox, monkeypatch):
     record = json.loads(sweep.record_path(cell).read_text())
     assert record["run_id"] == cell.run_id and record["cell"]["seed"] == 1
     assert record["final_eval_mean"] > 0 and record["steps_per_second"] > 0
-    assert record["episodic_return"], "no learning curve in the record"
+    assert record["episodic_return"] and record["modal_mass"], "no learning curve in the record"
     assert 0 < record["final_head"]["head/modal_mass"] <= 1 and record["final_head"]["head/tau"] == 2.5
     assert (sandbox / "runs" / cell.run_id / "checkpoint.pt").exists()
     assert sweep.run_cell(cell).startswith("skip")
