@@ -118,8 +118,8 @@ class Args:
     target_kl: float | None = None
     """stop the epochs of an update early once the approximate KL exceeds this"""
     compile: bool = False
-    """torch.compile the minibatch loss (forward and backward), after 5-25 s of compilation; its speed-up
-    is measured in README; falls back to eager mode where compilation fails"""
+    """torch.compile the minibatch loss (forward and backward), after 5-25 s of compilation; not faster
+    than eager in README's measurements; falls back to eager mode where compilation fails"""
 
     # --- evaluation, checkpoints ---
     eval_every: int = 10
@@ -502,8 +502,9 @@ def ppo_loss(agent: Agent, obs, samples, old_logprobs, advantages, old_values, r
 
 def compiled(function, enabled: bool):
     """torch.compile(function) when enabled. A 2 x 128 MLP at batch 64 spends most of its time
-    in per-operation overhead, which compilation fuses away. Where it cannot compile (no C++
-    compiler, an unsupported Python), the first call says so in one line and runs eagerly."""
+    in per-operation overhead, which compilation can fuse (on a 2-core CPU it did not pay, README).
+    Where it cannot compile (no C++ compiler, an unsupported Python), the first call says so in
+    one line and runs eagerly."""
     if not enabled:
         return function
     current = torch.compile(function)
