@@ -260,6 +260,8 @@ def aggregate(cells: list[Cell]) -> None:
         "point of its learning curve), mean over seeds.",
         "Steps/s as measured inside the sweep, where --workers runs share the machine (benchmarks/speed.py",
         "measures speed alone).",
+        "Code: the commit each row's runs were made with (records before a15132d do not say; they ran",
+        "earlier code, the same algorithms, the discrete heads sampled by torch.multinomial).",
         "",
     ]
     for group in dict.fromkeys(cell.group for cell in cells):
@@ -270,9 +272,9 @@ def aggregate(cells: list[Cell]) -> None:
         seeds = ", ".join(map(str, sorted({cell.seed for cell in group_cells})))
         lines += [f"## {group}", "", f"Each run, e.g.: `python {example}` (seeds {seeds}).", ""]
         lines += [
-            "| script | env | head | K | steps | seeds done | final return | per seed | training return | steps/s |"
+            "| script | env | head | K | steps | seeds done | final return | per seed | training return | steps/s | code |"
         ]
-        lines += ["|---|---|---|---|---|---|---|---|---|---|"]
+        lines += ["|---|---|---|---|---|---|---|---|---|---|---|"]
         rows = {}
         for cell in group_cells:
             rows.setdefault((cell.script, cell.env_id, cell.label, cell.num_bins, cell.total_timesteps), []).append(
@@ -290,8 +292,9 @@ def aggregate(cells: list[Cell]) -> None:
             last = [record["episodic_return"][-1][1] for record in done if record["episodic_return"]]
             training = f"{np.mean(last):.0f}" if last else "-"
             k = num_bins if label.split()[0] in ("gibbs", "ordinal", "unimodal") else "-"
+            code = ", ".join(sorted({record.get("commit", "earlier") for record in done})) or "-"
             lines.append(
-                f"| {script} | {env_id} | {label} | {k} | {steps:,} | {len(done)}/{len(row_cells)} | {result} | {per_seed} | {training} | {rate} |"
+                f"| {script} | {env_id} | {label} | {k} | {steps:,} | {len(done)}/{len(row_cells)} | {result} | {per_seed} | {training} | {rate} | {code} |"
             )
         lines.append("")
         for env_id in dict.fromkeys(cell.env_id for cell in group_cells):  # the plots of plot_curves

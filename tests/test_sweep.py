@@ -81,6 +81,7 @@ def test_a_run_leaves_a_record_and_is_then_skipped(sandbox, monkeypatch):
     assert record["run_id"] == cell.run_id and record["cell"]["seed"] == 1
     assert record["final_eval_mean"] > 0 and record["steps_per_second"] > 0
     assert record["episodic_return"] and record["modal_mass"], "no learning curve in the record"
+    assert "commit" in record  # the code it ran (empty outside a git checkout)
     assert 0 < record["final_head"]["head/modal_mass"] <= 1 and record["final_head"]["head/tau"] == 2.5
     assert (sandbox / "runs" / cell.run_id / "checkpoint.pt").exists()
     assert sweep.run_cell(cell).startswith("skip")
@@ -92,12 +93,16 @@ def test_aggregate_writes_mean_and_std_over_seeds_and_the_reading(sandbox):
     (sandbox / "records").mkdir()
     for cell, value in zip(cells[:2], (1000.0, 3000.0), strict=True):
         record = {"run_id": cell.run_id, "final_eval_mean": value, "steps_per_second": 500.0, "machine": "m"}
+        record |= {"commit": "abc1234"} if value > 2000 else {}  # the other one is an earlier record
         record["episodic_return"] = [(0, 0.0), (300_000, value)]
         (sandbox / "records" / f"{cell.run_id}.json").write_text(json.dumps(record))
     (sandbox / "reading.md").write_text("## Reading\n\nhand-written\n")
     sweep.aggregate(cells)
     results = (sandbox / "RESULTS.md").read_text()
     # the sample standard deviation (ddof 1) of 1000 and 3000 is 1414, and each seed's value follows
-    assert "| ppo | Hopper-v4 | gaussian | - | 300,000 | 2/3 | 2000 +- 1414 | 1000, 3000 | 2000 | 500 |" in results
-    assert "| ppo | Hopper-v4 | ordinal | 11 | 300,000 | 0/1 | - | - | - | - |" in results
+    assert (
+        "| ppo | Hopper-v4 | gaussian | - | 300,000 | 2/3 | 2000 +- 1414 | 1000, 3000 | 2000 | 500 | abc1234, earlier |"
+        in results
+    )
+    assert "| ppo | Hopper-v4 | ordinal | 11 | 300,000 | 0/1 | - | - | - | - | - |" in results
     assert results.rstrip().endswith("hand-written")
