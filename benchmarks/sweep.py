@@ -100,13 +100,14 @@ class Cell:
 def grid() -> list[Cell]:
     cells = []
     # the released code's per-bin transform (unimodal and ordinal) beside every head, where the
-    # paper claims its gains (Hopper's released unimodal rows are in unimodal-variants)
+    # paper claims its gains
     released = [("unimodal", "released"), ("ordinal", "released")]
     for env_id in ("Hopper-v4", "HalfCheetah-v4", "Walker2d-v4"):
         for policy in ("gaussian", "gaussian-tanh", "beta", "gibbs", "ordinal", "unimodal"):
             cells += [Cell("ppo-heads", "ppo", env_id, policy, seed, 300_000) for seed in SEEDS]
-        for policy, variant in released if env_id != "Hopper-v4" else []:
-            cells += [Cell("ppo-heads", "ppo", env_id, policy, seed, 300_000, variant=variant) for seed in SEEDS]
+        if env_id != "Hopper-v4":  # Hopper's released unimodal rows are in unimodal-variants
+            for policy, variant in released:
+                cells += [Cell("ppo-heads", "ppo", env_id, policy, seed, 300_000, variant=variant) for seed in SEEDS]
     # Humanoid, the paper's headline (unimodal 7072, gibbs 5443, ordinal 4941, gaussian 4886 at
     # 10M steps): those four heads and both released transforms
     for policy in ("gaussian", "unimodal", "gibbs", "ordinal"):
