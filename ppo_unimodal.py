@@ -852,6 +852,7 @@ class Run:
     saves: bool  # a run that resumed, or was ever checkpointed, keeps checkpointing
     start_step: int
     start_time: float = field(default_factory=time.time)
+    earlier_seconds: float = 0.0  # wall time before the resume, so a resumed run reports its whole time
     eval_seconds: float = 0.0
     last_eval: float | None = None
     recent_returns: deque = field(default_factory=lambda: deque(maxlen=20))
@@ -881,7 +882,8 @@ def start_run(args, agent, normalizer) -> tuple[Run, int, int, dict | None]:
 
     writer = SummaryWriter(run_dir, purge_step=global_step + 1 if checkpoint else None)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))  # fmt: skip
-    run = Run(args, run_dir, writer, saves=args.save_model or checkpoint is not None, start_step=global_step)
+    run = Run(args, run_dir, writer, saves=args.save_model or checkpoint is not None, start_step=global_step,
+              earlier_seconds=checkpoint.get("wall_seconds", 0.0) if checkpoint else 0.0)  # fmt: skip
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, run.handle_signal)
     if checkpoint:
@@ -894,6 +896,7 @@ def save_checkpoint(run: Run, agent, normalizer, algorithm_state: dict, iteratio
     mid-write never leaves a truncated checkpoint, and the previous one stays."""
     path = os.path.join(run.dir, "checkpoint.pt")
     state = {"algorithm": ALGORITHM, "args": asdict(run.args), "iteration": iteration, "global_step": global_step,
+             "wall_seconds": run.earlier_seconds + time.time() - run.start_time,
              "agent": agent.state_dict(), "normalizer": normalizer.state_dict(), "algorithm_state": algorithm_state,
              "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state()}}  # fmt: skip
     try:
@@ -962,12 +965,12 @@ def finish_run(run: Run, agent, normalizer, eval_env, envs, global_step: int, al
         save_checkpoint(run, agent, normalizer, algorithm_state, iteration, global_step)
     if args.capture_video:
         record_video(agent, normalizer, args, run.dir)
-    wall_seconds = time.time() - run.start_time
+    seconds = time.time() - run.start_time  # since the start or the resume
     summary = {"args": asdict(args), "algorithm": ALGORITHM, "device": str(next(agent.parameters()).device),
                "global_step": global_step, "final_eval_mean": float(np.mean(returns)),
                "final_eval_std": float(np.std(returns)), "final_eval_returns": returns,
-               "steps_per_second": (global_step - run.start_step) / (wall_seconds - run.eval_seconds),
-               "wall_time_seconds": wall_seconds}  # fmt: skip
+               "steps_per_second": (global_step - run.start_step) / (seconds - run.eval_seconds),
+               "wall_time_seconds": run.earlier_seconds + seconds}  # fmt: skip
     with open(os.path.join(run.dir, "summary.json"), "w") as file:
         json.dump(summary, file, indent=2)
     print(f"final deterministic evaluation: {summary['final_eval_mean']:.1f} +- {summary['final_eval_std']:.1f} over "

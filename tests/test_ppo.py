@@ -69,11 +69,14 @@ def test_same_seed_same_run(tmp_path):
 def test_resume_continues_from_the_saved_state(tmp_path, monkeypatch):
     """A resumed run starts from the saved weights, normalizer and optimizer state at the saved
     step, keeps checkpointing without --save-model, reaches its budget, and its final
-    checkpoint and summary.json agree on the step."""
+    checkpoint and summary.json agree on the step; its wall time counts the time before the
+    resume, its steps/s only the steps after it."""
     train_in_process(ppo, tmp_path, save_model=True, **TINY)
     checkpoint = tmp_path / "run" / "checkpoint.pt"
     saved = torch.load(checkpoint, weights_only=False)
-    assert (saved["iteration"], saved["global_step"]) == (2, 128)
+    assert (saved["iteration"], saved["global_step"]) == (2, 128) and saved["wall_seconds"] > 0
+    saved["wall_seconds"] = 1000.0  # as if the first part had run for 1000 s
+    torch.save(saved, checkpoint)
     seen = {}
 
     def first_rollout(agent, envs, normalizer, obs, num_steps, gamma):
@@ -95,6 +98,7 @@ def test_resume_continues_from_the_saved_state(tmp_path, monkeypatch):
     assert seen["iteration"] == 3 and seen["adam_steps"] == float(saved["algorithm_state"]["optimizer"]["state"][0]["step"]) + 8  # fmt: skip
     final = torch.load(checkpoint, weights_only=False)
     assert summary["global_step"] == final["global_step"] == 256 and final["iteration"] == 4
+    assert 1000 < final["wall_seconds"] <= summary["wall_time_seconds"] and summary["steps_per_second"] > 128 / 1000
 
 
 def test_resume_purges_the_logs_after_the_saved_step(tmp_path, monkeypatch):
