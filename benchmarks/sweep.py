@@ -261,8 +261,9 @@ def aggregate(cells: list[Cell]) -> None:
         "point of its learning curve), mean over seeds.",
         "Steps/s as measured inside the sweep, where --workers runs share the machine (benchmarks/speed.py",
         "measures speed alone).",
-        "Code: the commit each row's runs were made with; 'earlier': made before records kept it (before",
-        "a15132d; the reading says which code those rows ran).",
+        "Code: the commit checked out when each row's records were written (a resumed run may have begun",
+        "on an earlier one); 'earlier': made before records kept it (before a15132d; the reading says",
+        "which code those rows ran).",
         "",
     ]
     for group in dict.fromkeys(cell.group for cell in cells):
