@@ -111,6 +111,9 @@ class Args:
     """conjugate gradient iterations for the natural-gradient direction"""
     cg_damping: float = 0.1
     """damping added to the Fisher matrix: CG solves (F + damping I) x = g"""
+    fvp_subsample: int = 5
+    """the Fisher matrix is measured on every this-many-th sample of the rollout, as baselines'
+    trpo_mpi (5); 1: on the whole rollout"""
     line_search_shrink: float = 0.5
     """backtracking factor of the line search"""
     line_search_max_steps: int = 10
@@ -489,16 +492,21 @@ def mean_kl(agent: Agent, obs: torch.Tensor, old_dist: Distribution) -> torch.Te
 
 
 def fisher_vector_product(
-    agent: Agent, obs: torch.Tensor, old_dist: Distribution, damping: float
+    agent: Agent, obs: torch.Tensor, damping: float, subsample: int = 1
 ) -> Callable[[torch.Tensor], torch.Tensor]:
-    """v -> (F + damping I) v over policy_parameters(agent). F is the Hessian of the mean
-    KL(old || new) at new = old, which equals the Fisher matrix E_s E_a[g g^T] of the score
-    g = grad log pi(a|s) (Schulman et al. 2015, appendix C). Double backprop: the gradient of
-    the KL is built once with its graph, each product differentiates (grad KL . v) again.
-    old_dist must be the current policy's distribution on obs, detached (built under no_grad)."""
+    """v -> (F + damping I) v over policy_parameters(agent), with F measured on every
+    subsample-th observation of obs: baselines' trpo_mpi takes every fifth, a fifth of the cost
+    of each of the ~12 products of an update, and the same Fisher matrix in expectation.
+    F is the Hessian of the mean KL(current || new) at new = current, which equals the Fisher
+    matrix E_s E_a[g g^T] of the score g = grad log pi(a|s) (Schulman et al. 2015, appendix C).
+    Double backprop: the gradient of the KL is built once with its graph, each product
+    differentiates (grad KL . v) again."""
+    obs = obs[::subsample]
+    with torch.no_grad():
+        current = agent.distribution(obs)
     parameters = policy_parameters(agent)
     kl_gradient = flat_concat(
-        torch.autograd.grad(mean_kl(agent, obs, old_dist), parameters, create_graph=True, allow_unused=True),
+        torch.autograd.grad(mean_kl(agent, obs, current), parameters, create_graph=True, allow_unused=True),
         parameters,
     )
 
@@ -599,7 +607,7 @@ def line_search(
 def check_args(args: Args) -> None:
     """Every setting TRPO cannot use, as one line (tyro already rejects unknown choices)."""
     check_run_args(args)
-    check_positive(args, "max_kl", "cg_iters", "line_search_max_steps", "line_search_kl_factor", "critic_learning_rate",
+    check_positive(args, "max_kl", "cg_iters", "fvp_subsample", "line_search_max_steps", "line_search_kl_factor", "critic_learning_rate",
                    "critic_epochs")  # fmt: skip
     if not args.cg_damping >= 0:  # "not >= 0" also rejects NaN
         raise UsageError(f"--cg-damping must not be negative (got {args.cg_damping})")
@@ -649,7 +657,7 @@ def train(args: Args) -> dict:
         objective = surrogate(agent.distribution(batch.obs), batch.samples, batch.logprobs, advantages)
         gradient = flat_concat(torch.autograd.grad(objective, actor_parameters, allow_unused=True), actor_parameters)
         check_finite(iteration, policy_gradient=gradient)
-        fisher_product = fisher_vector_product(agent, batch.obs, old_dist, args.cg_damping)
+        fisher_product = fisher_vector_product(agent, batch.obs, args.cg_damping, args.fvp_subsample)
         direction, cg_residual = conjugate_gradient(fisher_product, gradient, args.cg_iters)
         quadratic_kl = 0.5 * (direction @ fisher_product(direction))
         if quadratic_kl > 0 and torch.isfinite(quadratic_kl):

@@ -53,11 +53,9 @@ def observations(seed: int = 1) -> torch.Tensor:
     return torch.randn(BATCH, OBS_DIM, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
 
 
-def fvp_matrix(agent: trpo.Agent, obs: torch.Tensor) -> torch.Tensor:
+def fvp_matrix(agent: trpo.Agent, obs: torch.Tensor, subsample: int = 1) -> torch.Tensor:
     """The matrix of v -> F v (no damping), column by column from fisher_vector_product."""
-    with torch.no_grad():
-        old_dist = agent.distribution(obs)
-    product = trpo.fisher_vector_product(agent, obs, old_dist, damping=0.0)
+    product = trpo.fisher_vector_product(agent, obs, damping=0.0, subsample=subsample)
     size = sum(p.numel() for p in trpo.policy_parameters(agent))
     return torch.stack([product(column) for column in torch.eye(size, dtype=torch.float64)], dim=1)
 
@@ -137,6 +135,16 @@ def test_fvp_equals_autograd_hessian_of_mean_kl(case):
     torch.testing.assert_close(fvp_matrix(agent, obs), hessian, rtol=1e-7, atol=1e-9)
 
 
+@pytest.mark.parametrize("policy", ["gaussian", "unimodal"])
+def test_fvp_on_a_subsample_is_the_fisher_of_that_subsample(policy):
+    """--fvp-subsample 5 (baselines' trpo_mpi): the product is the exact Fisher of every fifth
+    observation, and not the whole batch's."""
+    agent, obs = small_agent(policy, {}), observations()
+    subsampled = fvp_matrix(agent, obs, subsample=5)
+    torch.testing.assert_close(subsampled, kl_hessian(agent, obs[::5]), rtol=1e-7, atol=1e-9)
+    assert not torch.allclose(subsampled, kl_hessian(agent, obs), rtol=1e-3, atol=1e-6)
+
+
 @pytest.mark.parametrize("case", CONTINUOUS_CASES, ids=case_id)
 def test_fvp_equals_closed_form_fisher_for_continuous_heads(case):
     """F = mean_s J^T I J, with J the Jacobian of the distribution's parameters in the network
@@ -166,11 +174,9 @@ def test_fvp_equals_closed_form_fisher_for_continuous_heads(case):
 
 def test_fvp_adds_damping():
     agent, obs = small_agent("gaussian", {}), observations()
-    with torch.no_grad():
-        old_dist = agent.distribution(obs)
     vector = torch.randn(sum(p.numel() for p in trpo.policy_parameters(agent)), dtype=torch.float64)
-    plain = trpo.fisher_vector_product(agent, obs, old_dist, damping=0.0)(vector)
-    damped = trpo.fisher_vector_product(agent, obs, old_dist, damping=0.1)(vector)
+    plain = trpo.fisher_vector_product(agent, obs, damping=0.0)(vector)
+    damped = trpo.fisher_vector_product(agent, obs, damping=0.1)(vector)
     torch.testing.assert_close(damped, plain + 0.1 * vector)
 
 
@@ -241,7 +247,7 @@ def line_search_problem(policy: str = "gaussian", extra: dict | None = None):
     advantages = torch.randn(64, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
     parameters = trpo.policy_parameters(agent)
     gradient = flat_gradient(trpo.surrogate(agent.distribution(obs), samples, old_logprobs, advantages), parameters)
-    product = trpo.fisher_vector_product(agent, obs, old_dist, damping=0.1)
+    product = trpo.fisher_vector_product(agent, obs, damping=0.1)
     direction, _ = trpo.conjugate_gradient(product, gradient, iterations=10)
     max_kl = 0.01
     step = math.sqrt(2 * max_kl / (direction @ product(direction)).item()) * direction
@@ -333,7 +339,10 @@ def test_every_head_runs_a_tiny_budget_and_logs(case, tmp_path):
     missing = (TRPO_TAGS | HEAD_TAGS[policy]) - scalars.keys()
     assert not missing, missing
     assert [step for step, _ in scalars["trpo/kl"]] == [64, 128]
-    assert all(kl <= summary["args"]["max_kl"] * (1 + 1e-6) for _, kl in scalars["trpo/kl"])
+    # what the line search accepts: with the Fisher of a fifth of the batch, the full step's KL
+    # on the whole batch is max_kl only in expectation
+    accepted_kl = summary["args"]["max_kl"] * summary["args"]["line_search_kl_factor"]
+    assert all(kl <= accepted_kl * (1 + 1e-6) for _, kl in scalars["trpo/kl"])
     assert all(1 <= steps <= 10 for _, steps in scalars["trpo/line_search_steps"])
 
 
