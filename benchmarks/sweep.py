@@ -53,6 +53,8 @@ class Cell:
     learn_tau: bool = False
     num_envs: int = 1
     """environments stepped in one process; each takes 2048 / num_envs steps per update"""
+    library_value_loss: bool = False
+    """PPO with the library's value loss: no clipping, weight 0.5 on the squared error"""
 
     @property
     def label(self) -> str:
@@ -64,6 +66,10 @@ class Cell:
             name += " (released)"
         if self.num_envs > 1:
             name += f", {self.num_envs} envs"
+        if self.library_value_loss:
+            name += ", library value loss"
+        if self.script == "peer":
+            name += " (library PPO)"
         return name
 
     @property
@@ -72,9 +78,13 @@ class Cell:
         variant += "-released" if self.policy == "ordinal" and self.variant == "released" else ""
         tau = "-learn-tau" if self.learn_tau else ""
         envs = f"__E{self.num_envs}" if self.num_envs > 1 else ""
+        envs += "__mse" if self.library_value_loss else ""
         return f"{self.script}__{self.env_id}__{self.policy}{variant}{tau}__K{self.num_bins}__{self.total_timesteps}{envs}__s{self.seed}"
 
     def command(self) -> list[str]:
+        if self.script == "peer":  # the library's PPO (gaussian), benchmarks/peer_ppo.py: no checkpoints
+            return [sys.executable, str(BENCHMARKS / "peer_ppo.py"), "--env-id", self.env_id, "--seed", str(self.seed),
+                    "--total-timesteps", str(self.total_timesteps), "--output-dir", str(RUNS), "--run-name", self.run_id]  # fmt: skip
         command = [sys.executable, str(ROOT / f"{self.script}_unimodal.py"), "--env-id", self.env_id]
         command += ["--policy", self.policy, "--seed", str(self.seed), "--total-timesteps", str(self.total_timesteps)]
         command += ["--output-dir", str(RUNS), "--run-name", self.run_id, "--torch-threads", "1"]
@@ -88,6 +98,8 @@ class Cell:
             command += ["--learn-tau"]
         if self.num_envs > 1:
             command += ["--num-envs", str(self.num_envs), "--num-steps", str(2048 // self.num_envs)]
+        if self.library_value_loss:
+            command += ["--no-clip-vloss", "--vf-coef", "1.0"]
         # a checkpoint every 10 iterations: a sweep stopped with Ctrl-C (or killed) continues
         # the run from its last checkpoint rather than from step 0 (with fresh episodes)
         command += ["--save-model", "--save-every", "10"]
@@ -139,6 +151,14 @@ def grid() -> list[Cell]:
             cells += [
                 Cell("inverted-pendulum", script, "InvertedPendulum-v4", policy, seed, steps) for seed in (4, 5, 6)
             ]
+    # is the gaussian baseline as strong as the library's PPO with the same settings? ours with
+    # its defaults, ours with the library's value loss, the library (benchmarks/peer_ppo.py)
+    for group, envs, seeds in (("baseline-hopper", ["Hopper-v4"], range(1, 9)),
+                               ("baseline-more", ["Walker2d-v4", "HalfCheetah-v4"], range(1, 6))):  # fmt: skip
+        for env_id in envs:
+            for script, library_value_loss in (("ppo", False), ("ppo", True), ("peer", False)):
+                cells += [Cell(group, script, env_id, "gaussian", seed, 300_000, library_value_loss=library_value_loss)
+                          for seed in seeds]  # fmt: skip
     return cells
 
 
