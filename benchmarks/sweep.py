@@ -17,6 +17,7 @@ Usage:
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import platform
@@ -55,6 +56,8 @@ class Cell:
     """environments stepped in one process; each takes 2048 / num_envs steps per update"""
     library_value_loss: bool = False
     """PPO with the library's value loss: no clipping, weight 0.5 on the squared error"""
+    fvp_subsample: int = 5
+    """TRPO's --fvp-subsample; the earlier TRPO records ran with the whole batch (1)"""
 
     @property
     def label(self) -> str:
@@ -70,6 +73,8 @@ class Cell:
             name += ", library value loss"
         if self.script == "peer":
             name += " (library PPO)"
+        if self.script == "trpo" and self.fvp_subsample == 1:
+            name += ", whole-batch Fisher"
         return name
 
     @property
@@ -79,6 +84,7 @@ class Cell:
         tau = "-learn-tau" if self.learn_tau else ""
         envs = f"__E{self.num_envs}" if self.num_envs > 1 else ""
         envs += "__mse" if self.library_value_loss else ""
+        envs += "__fvp1" if self.script == "trpo" and self.fvp_subsample == 1 else ""
         return f"{self.script}__{self.env_id}__{self.policy}{variant}{tau}__K{self.num_bins}__{self.total_timesteps}{envs}__s{self.seed}"
 
     def command(self) -> list[str]:
@@ -100,6 +106,8 @@ class Cell:
             command += ["--num-envs", str(self.num_envs), "--num-steps", str(2048 // self.num_envs)]
         if self.library_value_loss:
             command += ["--no-clip-vloss", "--vf-coef", "1.0"]
+        if self.script == "trpo":
+            command += ["--fvp-subsample", str(self.fvp_subsample)]
         # a checkpoint every 10 iterations: a sweep stopped with Ctrl-C (or killed) continues
         # the run from its last checkpoint rather than from step 0 (with fresh episodes)
         command += ["--save-model", "--save-every", "10"]
@@ -131,9 +139,11 @@ def grid() -> list[Cell]:
     # the released code's own Humanoid budget, with the defaults (README's long-run paragraph)
     for policy, variant in [("gaussian", "poisson"), ("unimodal", "poisson"), ("unimodal", "released")]:
         cells += [Cell("humanoid-3m", "ppo", "Humanoid-v4", policy, seed, 3_000_000, variant=variant) for seed in SEEDS]
-    for script in ("trpo", "acktr"):
+    # TRPO with the Fisher of the whole batch (the earlier rows) and of every fifth sample (baselines')
+    for script, fvp_subsample in (("trpo", 1), ("trpo", 5), ("acktr", 5)):
         for policy in ("gaussian", "unimodal"):
-            cells += [Cell("trpo-acktr", script, "Hopper-v4", policy, seed, 300_000) for seed in SEEDS]
+            cells += [Cell("trpo-acktr", script, "Hopper-v4", policy, seed, 300_000, fvp_subsample=fvp_subsample)
+                      for seed in SEEDS]  # fmt: skip
     for variant in ("poisson", "paper", "released"):
         for learn_tau in (False, True):
             cells += [Cell("unimodal-variants", "ppo", "Hopper-v4", "unimodal", seed, 300_000, variant=variant,
@@ -151,6 +161,9 @@ def grid() -> list[Cell]:
             cells += [
                 Cell("inverted-pendulum", script, "InvertedPendulum-v4", policy, seed, steps) for seed in (4, 5, 6)
             ]
+    # the paper's largest gap (TRPO Humanoid: unimodal 4993 against gaussian 2955 at 10M steps)
+    for policy in ("gaussian", "unimodal"):
+        cells += [Cell("trpo-humanoid", "trpo", "Humanoid-v4", policy, seed, 3_000_000) for seed in SEEDS]
     # is the gaussian baseline as strong as the library's PPO with the same settings? ours with
     # its defaults, ours with the library's value loss, the library (benchmarks/peer_ppo.py)
     for group, envs, seeds in (("baseline-hopper", ["Hopper-v4"], range(1, 9)),
@@ -166,7 +179,8 @@ def grid() -> list[Cell]:
 class Args:
     groups: list[str] = field(
         default_factory=lambda: ["ppo-heads", "trpo-acktr", "unimodal-variants", "ppo-humanoid", "ppo-num-envs",
-                                 "inverted-pendulum", "humanoid-3m"]
+                                 "inverted-pendulum", "humanoid-3m", "baseline-hopper", "baseline-more",
+                                 "trpo-humanoid"]
     )  # fmt: skip
     """groups of the grid to run, in this order"""
     workers: int = 2
@@ -263,6 +277,43 @@ def load_records() -> list[dict]:
     return [json.loads(path.read_text()) for path in sorted(RECORDS.glob("*.json"))]
 
 
+def difference_of_means(a: list[float], b: list[float], resamples: int = 10_000) -> dict[str, float]:
+    """mean(a) - mean(b) with Welch's t, the exact two-sided permutation p-value (the share of
+    all splits of the pooled values into groups of these sizes whose difference is at least as
+    large) and a 95 % bootstrap interval (seeds resampled within each group, fixed stream)."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    difference = a.mean() - b.mean()
+    welch_t = difference / np.sqrt(a.var(ddof=1) / len(a) + b.var(ddof=1) / len(b))
+    pooled, total = np.concatenate([a, b]), a.sum() + b.sum()
+    split_sums = np.array([pooled[list(chosen)].sum() for chosen in itertools.combinations(range(len(pooled)), len(a))])
+    split_differences = split_sums / len(a) - (total - split_sums) / len(b)
+    p_value = float(np.mean(np.abs(split_differences) >= abs(difference) - 1e-9))
+    generator = np.random.default_rng(0)
+    boot = generator.choice(a, (resamples, len(a))).mean(1) - generator.choice(b, (resamples, len(b))).mean(1)
+    low, high = np.percentile(boot, [2.5, 97.5])
+    return {"difference": difference, "welch_t": welch_t, "p_value": p_value, "low": low, "high": high}
+
+
+def difference_lines(group_cells: list[Cell], records: dict) -> list[str]:
+    """For the baseline groups: each row of an environment against the library's PPO, and ours
+    with the library's value loss against ours with the defaults."""
+    finals: dict[tuple[str, str], list[float]] = {}
+    for cell in group_cells:
+        if cell.run_id in records:
+            finals.setdefault((cell.env_id, cell.label), []).append(records[cell.run_id]["final_eval_mean"])
+    lines = ["| env | row | against | difference of means | Welch t | permutation p | 95 % bootstrap interval |"]
+    lines += ["|---|---|---|---|---|---|---|"]
+    library, ours, mse = "gaussian (library PPO)", "gaussian", "gaussian, library value loss"
+    for env_id in dict.fromkeys(cell.env_id for cell in group_cells):
+        for row, against in ((ours, library), (mse, library), (mse, ours)):
+            a, b = finals.get((env_id, row), []), finals.get((env_id, against), [])
+            if len(a) > 1 and len(b) > 1:
+                d = difference_of_means(a, b)
+                lines.append(f"| {env_id} | {row} ({len(a)}) | {against} ({len(b)}) | {d['difference']:.0f} | "
+                             f"{d['welch_t']:.2f} | {d['p_value']:.3f} | {d['low']:.0f} to {d['high']:.0f} |")  # fmt: skip
+    return lines + [""] if len(lines) > 2 else []
+
+
 def aggregate(cells: list[Cell]) -> None:
     """RESULTS.md: one table per group, mean and std over seeds of the final deterministic
     evaluation return and of steps/s; plus learning-curve PNGs when matplotlib is present."""
@@ -319,6 +370,8 @@ def aggregate(cells: list[Cell]) -> None:
                 f"| {script} | {env_id} | {label} | {k} | {steps:,} | {len(done)}/{len(row_cells)} | {result} | {per_seed} | {training} | {rate} | {code} |"
             )
         lines.append("")
+        if group.startswith("baseline"):
+            lines += difference_lines(group_cells, records)
         for env_id in dict.fromkeys(cell.env_id for cell in group_cells):  # the plots of plot_curves
             for figure in (f"curves_{group}_{env_id}.png", f"end_bin_share_{group}_{env_id}.png"):
                 if (BENCHMARKS / figure).exists():

@@ -34,7 +34,8 @@ def test_grid_is_the_promised_one():
     # scripts, three variants x two tau settings, six Humanoid heads at 1M and three at 3M
     assert count("ppo-heads") == (6 * 3 + 2 * 2) * 3 and count("ppo-heads", env_id="Walker2d-v4") == 8 * 3
     assert count("ppo-heads", variant="released", env_id="Hopper-v4") == 0
-    assert count("trpo-acktr") == 2 * 2 * 3 and count("trpo-acktr", env_id="Hopper-v4") == 12
+    # TRPO with the whole-batch Fisher (the earlier records) and with baselines' fifth of the batch
+    assert count("trpo-acktr") == 3 * 2 * 3 and count("trpo-acktr", script="trpo", fvp_subsample=1) == 6
     assert count("unimodal-variants") == 3 * 2 * 3 and count("unimodal-variants", learn_tau=True) == 9
     assert count("ppo-humanoid", total_timesteps=1_000_000, env_id="Humanoid-v4") == 6 * 3
     assert count("humanoid-3m", total_timesteps=3_000_000) == 3 * 3
@@ -43,11 +44,17 @@ def test_grid_is_the_promised_one():
         5,
         6,
     }
-    assert {cell.seed for cell in cells if cell.group != "inverted-pendulum"} == set(sweep.SEEDS) == {1, 2, 3}
+    assert count("trpo-humanoid", total_timesteps=3_000_000) == 2 * 3
+    # the baseline groups: ours, ours with the library's value loss, the library; seeds 1-8 on Hopper
+    assert count("baseline-hopper") == 3 * 8 and count("baseline-hopper", script="peer") == 8
+    assert count("baseline-more") == 2 * 3 * 5 and count("baseline-more", library_value_loss=True) == 10
+    short_groups = ("inverted-pendulum", "baseline-hopper", "baseline-more")
+    assert {cell.seed for cell in cells if cell.group not in short_groups} == set(sweep.SEEDS) == {1, 2, 3}
     # 1 and 8 environments for two heads; the 1-env runs are those of ppo-heads
     assert count("ppo-num-envs") == 2 * 2 * 3 and count("ppo-num-envs", num_envs=8) == 6
     # the fixed-tau poisson run is in two groups and runs once, and so are the 1-env runs of ppo-num-envs
-    assert len(unique) == len(cells) - 3 - 6
+    # ... and the baseline groups' first three seeds of ours are the ppo-heads gaussian runs (6 more)
+    assert len(unique) == len(cells) - 3 - 6 - 3 - 6
 
 
 def test_command_continues_from_a_checkpoint(sandbox):
@@ -106,3 +113,27 @@ def test_aggregate_writes_mean_and_std_over_seeds_and_the_reading(sandbox):
     )
     assert "| ppo | Hopper-v4 | ordinal | 11 | 300,000 | 0/1 | - | - | - | - | - |" in results
     assert results.rstrip().endswith("hand-written")
+
+
+def test_difference_of_means_by_exact_permutation():
+    # 1, 2, 3 against 4, 5, 6: of the 20 splits of six values into three and three, only the
+    # given one and its mirror image are as far apart (difference -3)
+    result = sweep.difference_of_means([1.0, 2.0, 3.0], [4.0, 5.0, 6.0])
+    assert result["difference"] == -3.0 and result["p_value"] == 2 / 20
+    assert result["welch_t"] == pytest.approx(-3.0 / (2 / 3) ** 0.5)
+    assert -5.0 <= result["low"] < result["high"] <= -1.0
+    assert sweep.difference_of_means([1.0, 3.0], [1.0, 3.0])["p_value"] == 1.0
+
+
+def test_the_peer_and_library_value_loss_cells():
+    peer = sweep.Cell("baseline-hopper", "peer", "Hopper-v4", "gaussian", 4, 300_000)
+    assert peer.command()[1].endswith("benchmarks/peer_ppo.py") and peer.label == "gaussian (library PPO)"
+    assert "--seed" in peer.command() and "--save-model" not in peer.command()
+    mse = sweep.Cell("baseline-hopper", "ppo", "Hopper-v4", "gaussian", 4, 300_000, library_value_loss=True)
+    start = mse.command().index("--no-clip-vloss")
+    assert mse.command()[start : start + 3] == ["--no-clip-vloss", "--vf-coef", "1.0"] and mse.run_id.endswith(
+        "__mse__s4"
+    )
+    whole = sweep.Cell("trpo-acktr", "trpo", "Hopper-v4", "gaussian", 1, 300_000, fvp_subsample=1)
+    assert whole.run_id == "trpo__Hopper-v4__gaussian__K11__300000__fvp1__s1"
+    assert whole.command()[whole.command().index("--fvp-subsample") + 1] == "1"
