@@ -2,9 +2,9 @@
 
 The ACKTR member of the single-file reference for "Discretizing Continuous Action Space with
 Unimodal Probability Distributions for On-Policy Reinforcement Learning" (the paper applies the
-unimodal head to PPO, TRPO and ACKTR; its ACKTR runs use K in {9, 11, 15}). The policy heads
-and the run helpers are the same code as in ppo_unimodal.py, copied verbatim; only the update
-differs.
+unimodal head to PPO, TRPO and ACKTR; its ACKTR runs use K in {9, 11, 15}). The policy heads,
+the on-policy core and the plumbing are the same code as in ppo_unimodal.py, copied verbatim;
+only the update differs.
 
 ACKTR (Wu et al. 2017) is an actor-critic whose steps are natural-gradient steps inside a KL
 trust region, with the Fisher matrix approximated by K-FAC (Martens & Grosse 2015). For a
@@ -51,7 +51,8 @@ import signal
 import sys
 import time
 from collections import deque
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
 from functools import partial
 from typing import Literal
 
@@ -170,22 +171,12 @@ ALGORITHM = "acktr"
 
 # ======================================================================================
 # Policy heads. This block (down to the "end of policy heads" line) is copied verbatim
-# into every script of the project; tests/test_copies.py keeps the copies identical.
+# into every training script; tests/test_copies.py keeps the copies identical.
 # Every head turns torso features into a torch Distribution over its own sample space
 # (Gaussian/Beta variates or bin indices) and maps samples to actions in [-1, 1]^D.
 # ======================================================================================
 
 DEFAULT_TAU = {"unimodal": 2.5, "gibbs": 1.5}  # the paper's settings
-
-
-class UsageError(Exception):
-    """Bad input from the user: printed as one line, the script exits with status 2."""
-
-
-def check_positive(args, *names: str) -> None:
-    for name in names:
-        if not getattr(args, name) > 0:  # "not > 0" also rejects NaN
-            raise UsageError(f"--{name.replace('_', '-')} must be positive (got {getattr(args, name)})")
 
 
 def resolved_tau(args) -> float | None:
@@ -199,27 +190,6 @@ def resolved_tau(args) -> float | None:
     if args.learn_tau and not args.tau_min < tau < args.tau_max:
         return (args.tau_min + args.tau_max) / 2  # gibbs' 1.5 sits on the paper's lower bound
     return tau
-
-
-def check_policy_args(args) -> None:
-    """Reject head settings that have no meaning, with a message that says why."""
-    if args.policy in ("gibbs", "ordinal", "unimodal") and args.num_bins < 2:
-        raise UsageError(f"--num-bins must be at least 2 (got {args.num_bins})")
-    for name in ("tau", "learn_tau"):
-        if getattr(args, name) not in (None, False) and args.policy not in DEFAULT_TAU:
-            raise UsageError(
-                f"--{name.replace('_', '-')} applies to the gibbs and unimodal heads, not to {args.policy}"
-            )
-    tau = resolved_tau(args)
-    if tau is not None and not tau > 0:
-        raise UsageError(f"--tau must be positive (got {tau})")
-    if args.learn_tau:
-        check_positive(args, "tau_min")
-        if not args.tau_min < args.tau_max:
-            raise UsageError(f"--tau-min ({args.tau_min}) must be below --tau-max ({args.tau_max})")
-        if not args.tau_min < tau < args.tau_max:
-            raise UsageError(f"a learned temperature starts at --tau = {tau}, which must lie strictly between "
-                             f"--tau-min {args.tau_min} and --tau-max {args.tau_max}")  # fmt: skip
 
 
 def layer_init(layer: nn.Linear, std: float = math.sqrt(2), bias: float = 0.0) -> nn.Linear:
@@ -492,6 +462,181 @@ class Agent(nn.Module):
 # ============================== end of policy heads ===================================
 
 
+# ======================================================================================
+# The on-policy core: environments, normalization, the rollout, GAE, evaluation. This
+# block (down to the "end of on-policy core" line) is copied verbatim into every training
+# script and kept identical by tests/test_copies.py: the three algorithms share it.
+# ======================================================================================
+
+
+def make_env(env_id: str, render_mode: str | None = None) -> gym.Env:
+    """One environment whose actions are expressed in [-1, 1]^D (rescaled to its Box bounds)."""
+    try:
+        env = gym.make(env_id, render_mode=render_mode)
+    except gym.error.Error as error:
+        raise UsageError(f"cannot make environment {env_id!r}: {error}") from None
+    space = env.action_space
+    if not isinstance(space, gym.spaces.Box) or not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):
+        raise UsageError(f"{env_id} has the action space {space}; the heads need a bounded Box")
+    if not isinstance(env.observation_space, gym.spaces.Box) or len(env.observation_space.shape) != 1:
+        raise UsageError(f"{env_id} must have a flat Box observation space (got {env.observation_space})")
+    return gym.wrappers.RescaleAction(env, -np.ones(space.shape, np.float32), np.ones(space.shape, np.float32))
+
+
+def make_vector_env(args) -> gym.vector.VectorEnv:
+    # SAME_STEP autoreset: the step that ends an episode already returns the next episode's
+    # first observation, and the final one in infos["final_obs"]. (Gymnasium 1.x defaults to
+    # NEXT_STEP, where the step after a done is a fake reset transition with reward 0.)
+    make_env(args.env_id).close()  # a bad id fails here with a clear message
+    mode = gym.vector.AutoresetMode.SAME_STEP
+    envs = gym.vector.SyncVectorEnv([lambda: make_env(args.env_id)] * args.num_envs, autoreset_mode=mode)
+    return gym.wrappers.vector.RecordEpisodeStatistics(envs)  # undiscounted returns in infos["episode"]
+
+
+class RunningMeanStd:
+    """Running mean and variance of a stream of batches (parallel Welford / Chan et al.)."""
+
+    def __init__(self, shape: tuple[int, ...]):
+        self.mean, self.var, self.count = np.zeros(shape), np.ones(shape), 1e-4
+
+    def update(self, batch: np.ndarray) -> None:
+        batch_count = batch.shape[0]
+        batch_mean = batch.sum(0) / batch_count
+        batch_var = ((batch - batch_mean) ** 2).sum(0) / batch_count  # np.var is slower on the hot path
+        delta, total = batch_mean - self.mean, self.count + batch_count
+        self.mean = self.mean + delta * batch_count / total
+        self.var = (
+            self.var * self.count + batch_var * batch_count + delta**2 * self.count * batch_count / total
+        ) / total
+        self.count = total
+
+
+class Normalizer:
+    """Observation normalization (clipped to +-10) and reward scaling by the running standard
+    deviation of the discounted return. Its statistics are part of every checkpoint: a policy
+    evaluated with other statistics sees other observations."""
+
+    clip = 10.0
+
+    def __init__(self, obs_dim: int, num_envs: int, gamma: float):
+        self.obs_stats, self.return_stats = RunningMeanStd((obs_dim,)), RunningMeanStd(())
+        self.discounted_return, self.gamma = np.zeros(num_envs), gamma
+
+    def observation(self, obs: np.ndarray, update: bool) -> np.ndarray:
+        if update:
+            self.obs_stats.update(obs)
+        normalized = (obs - self.obs_stats.mean) / np.sqrt(self.obs_stats.var + 1e-8)
+        return np.clip(normalized, -self.clip, self.clip).astype(np.float32)
+
+    def reward(self, reward: np.ndarray, episode_end: np.ndarray) -> np.ndarray:
+        self.discounted_return = self.discounted_return * self.gamma + reward
+        self.return_stats.update(self.discounted_return)
+        self.discounted_return[episode_end] = 0.0
+        return np.clip(reward / np.sqrt(self.return_stats.var + 1e-8), -self.clip, self.clip).astype(np.float32)
+
+    def state_dict(self) -> dict:
+        return {"obs": vars(self.obs_stats).copy(), "return": vars(self.return_stats).copy()}
+
+    def load_state_dict(self, state: dict) -> None:
+        vars(self.obs_stats).update(state["obs"])
+        vars(self.return_stats).update(state["return"])
+
+
+@dataclass
+class Rollout:
+    """num_steps steps of every environment, each tensor of shape (num_steps, num_envs, ...);
+    samples are stored as float (bin indices are exact in float32)."""
+
+    obs: torch.Tensor
+    samples: torch.Tensor
+    rewards: torch.Tensor
+    episode_ends: torch.Tensor
+    next_obs: torch.Tensor  # where the next rollout starts
+
+
+def collect_rollout(agent, envs, normalizer, obs, num_steps: int, gamma: float) -> tuple[Rollout, list]:
+    """num_steps steps of every environment with actions sampled from the current policy, and
+    the (return, length) of each episode that ended meanwhile. Each step runs only what acting
+    needs, the policy at batch size 1: log-probabilities and values of the whole rollout are
+    one batched pass afterwards (logprobs_values_and_gae), a small fraction of the per-step cost."""
+    device, columns, episodes = obs.device, [], []
+    for _step in range(num_steps):
+        with torch.no_grad():
+            sample = agent.distribution(obs).sample()
+        raw_obs, reward, terminated, truncated, infos = envs.step(agent.head.to_unit_action(sample).cpu().numpy())
+        episode_end = terminated | truncated
+        scaled_reward = normalizer.reward(reward, episode_end)
+        next_obs = torch.as_tensor(normalizer.observation(raw_obs, update=True), device=device)
+        # A time limit is not a terminal state: bootstrap with the value of the final
+        # observation, r + gamma V(s_T), and cut the advantage chain there as for any end.
+        truncated_only = truncated & ~terminated
+        if truncated_only.any():
+            final_obs = normalizer.observation(np.stack(infos["final_obs"][truncated_only]), update=False)
+            with torch.no_grad():
+                final_value = agent.value(torch.as_tensor(final_obs, device=device)).cpu().numpy()
+            scaled_reward[truncated_only] += gamma * final_value
+        if "episode" in infos:
+            ended = infos["_episode"]
+            episodes += zip(infos["episode"]["r"][ended].tolist(), infos["episode"]["l"][ended].tolist(), strict=True)
+        columns.append((obs, sample.float(), scaled_reward, episode_end))
+        obs = next_obs
+    observations, samples, rewards, ends = zip(*columns, strict=True)
+    rewards, ends = (torch.as_tensor(np.stack(x), dtype=torch.float32, device=device) for x in (rewards, ends))
+    return Rollout(torch.stack(observations), torch.stack(samples), rewards, ends, next_obs=obs), episodes
+
+
+@dataclass
+class Batch:
+    """One rollout flattened over (step, environment), with the policy's log-probabilities and
+    values at collection time, and the advantages and returns."""
+
+    obs: torch.Tensor
+    samples: torch.Tensor
+    logprobs: torch.Tensor
+    values: torch.Tensor
+    advantages: torch.Tensor
+    returns: torch.Tensor
+
+
+def logprobs_values_and_gae(agent, rollout: Rollout, gamma: float, gae_lambda: float) -> Batch:
+    """The rollout as a batch: the log-probabilities and values of the policy that collected it
+    (one batched pass, no gradient), then generalized advantage estimation (Schulman et al. 2016)
+    and the lambda-returns. With SAME_STEP autoreset the value after an episode end belongs to
+    the next episode, so it is masked out, never mixed in."""
+    obs, samples = rollout.obs.flatten(0, 1), rollout.samples.flatten(0, 1)
+    with torch.no_grad():
+        logprobs, flat_values = agent.distribution(obs).log_prob(samples), agent.value(obs)
+        following_value = agent.value(rollout.next_obs)
+    values = flat_values.view(rollout.rewards.shape)
+    advantages, last_advantage = torch.zeros_like(rollout.rewards), torch.zeros_like(following_value)
+    for t in reversed(range(len(rollout.rewards))):
+        not_end = 1.0 - rollout.episode_ends[t]
+        delta = rollout.rewards[t] + gamma * following_value * not_end - values[t]
+        last_advantage = delta + gamma * gae_lambda * not_end * last_advantage
+        advantages[t], following_value = last_advantage, values[t]
+    advantages = advantages.flatten()
+    return Batch(obs, samples, logprobs, flat_values, advantages, returns=flat_values + advantages)
+
+
+def evaluate(agent: Agent, normalizer: Normalizer, env: gym.Env, episodes: int, seed: int) -> list[float]:
+    """Deterministic actions, frozen normalization statistics, fixed episode seeds: the result
+    depends on the agent and the statistics only, not on the history of the run."""
+    returns, device = [], next(agent.parameters()).device
+    for episode in range(episodes):
+        (obs, _), episode_return, done = env.reset(seed=seed + 10_000 + episode), 0.0, False
+        while not done:
+            obs_tensor = torch.as_tensor(normalizer.observation(obs[None], update=False), device=device)
+            with torch.no_grad():
+                action = agent.deterministic_action(obs_tensor)[0].cpu().numpy()
+            obs, reward, terminated, truncated, _ = env.step(action)
+            episode_return, done = episode_return + float(reward), terminated or truncated
+        returns.append(episode_return)
+    return returns
+
+
+# ============================== end of on-policy core =================================
+
+
 # K-FAC (Martens & Grosse 2015) as ACKTR uses it (Wu et al. 2017); the equations are in the
 # module docstring.
 
@@ -503,7 +648,9 @@ def eigen(matrix: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return values.clamp(min=0.0).to(matrix.dtype), vectors.to(matrix.dtype)
 
 
-def kronecker_precondition(grad: torch.Tensor, eigen_a: tuple, eigen_g: tuple, damping: float, power: int = -1) -> torch.Tensor:  # fmt: skip
+def kronecker_precondition(
+    grad: torch.Tensor, eigen_a: tuple, eigen_g: tuple, damping: float, power: int = -1
+) -> torch.Tensor:
     """V = Q_G [(Q_G^T dW Q_A) / (d_G d_A^T + damping)] Q_A^T for dW of shape (out, in + 1).
     With column-major vec, vec(G X A) = (A kron G) vec(X) and A kron G = (Q_A kron Q_G)
     diag(d_A kron d_G) (Q_A kron Q_G)^T, so vec(V) = (A kron G + damping I)^-1 vec(dW)
@@ -660,8 +807,7 @@ def check_args(args: Args) -> None:
     for name in ("stat_decay", "momentum"):
         if not 0 <= getattr(args, name) < 1:
             raise UsageError(f"--{name.replace('_', '-')} must lie in [0, 1) (got {getattr(args, name)})")
-    if args.value_iterations < 0:
-        raise UsageError(f"--value-iterations must not be negative (got {args.value_iterations})")
+    check_positive(args, "value_iterations", "ent_coef", or_zero=True)
 
 
 def train(args: Args) -> dict:
@@ -678,7 +824,13 @@ def train(args: Args) -> dict:
                       args.stat_decay, cold_steps=1, **shared)  # fmt: skip
     # baselines' value function: damping 0.1, statistics decay 0.95, 50 cold SGD steps
     critic_kfac = KFAC([agent.critic], args.value_learning_rate, args.value_kl_clip, 0.1, 0.95, cold_steps=50, **shared)
-    run, start_iteration, global_step, saved = start_run(args, agent, normalizer)
+    run, start_iteration, global_step, saved = start_run(
+        args,
+        agent,
+        normalizer,
+        eval_env,
+        lambda: {"actor": actor_kfac.state_dict(), "critic": critic_kfac.state_dict()},
+    )
     if saved:
         actor_kfac.load_state_dict(saved["actor"])
         critic_kfac.load_state_dict(saved["critic"])
@@ -693,7 +845,7 @@ def train(args: Args) -> dict:
         # of its Atari version)
         rollout, episodes = collect_rollout(agent, envs, normalizer, next_obs, args.num_steps, args.gamma)
         next_obs, global_step = rollout.next_obs, global_step + batch_size
-        batch = compute_gae(agent, rollout, args.gamma, args.gae_lambda)
+        batch = logprobs_values_and_gae(agent, rollout, args.gamma, args.gae_lambda)
         advantages = batch.advantages
         if args.norm_adv:
             advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
@@ -754,18 +906,21 @@ def train(args: Args) -> dict:
             "acktr/value_nu": critic_step["nu"],
             "acktr/value_quadratic_kl": critic_step["quadratic_kl"],
         }
-        end_iteration(run, agent, normalizer, eval_env, batch, episodes, scalars, iteration, num_iterations,
-                      global_step, {"actor": actor_kfac.state_dict(), "critic": critic_kfac.state_dict()})  # fmt: skip
+        end_iteration(run, batch, episodes, scalars, iteration, global_step)
 
-    algorithm_state = {"actor": actor_kfac.state_dict(), "critic": critic_kfac.state_dict()}
-    return finish_run(run, agent, normalizer, eval_env, envs, global_step, algorithm_state)
+    return finish_run(run, envs, global_step)
 
 
 # ======================================================================================
-# Rollouts, environments, normalization, evaluation, checkpoints. This block (down to
-# the "end of run helpers" line) is copied verbatim into every training script and kept
-# identical by tests/test_copies.py: the three algorithms share it to the letter.
+# Plumbing: argument checks, the run folder and its logs, checkpoints and resume, signals,
+# the progress line, summary.json, --eval-checkpoint and main. This block (down to the
+# "end of plumbing" line) is copied verbatim into every training script and kept
+# identical by tests/test_copies.py.
 # ======================================================================================
+
+
+class UsageError(Exception):
+    """Bad input from the user: printed as one line, the script exits with status 2."""
 
 
 class RunError(Exception):
@@ -779,15 +934,56 @@ def check_finite(iteration: int, **quantities: torch.Tensor) -> None:
             raise RunError(f"non-finite {name.replace('_', ' ')} at iteration {iteration}")
 
 
+def check_positive(args, *names: str, or_zero: bool = False) -> None:
+    for name in names:
+        value = getattr(args, name)
+        if not (value >= 0 if or_zero else value > 0):  # "not" also rejects NaN
+            kind = "must not be negative" if or_zero else "must be positive"
+            raise UsageError(f"--{name.replace('_', '-')} {kind} (got {value})")
+
+
+def check_policy_args(args) -> None:
+    """Reject head settings that have no meaning, with a message that says why."""
+    if args.policy in ("gibbs", "ordinal", "unimodal") and args.num_bins < 2:
+        raise UsageError(f"--num-bins must be at least 2 (got {args.num_bins})")
+    for name in ("tau", "learn_tau"):
+        if getattr(args, name) not in (None, False) and args.policy not in DEFAULT_TAU:
+            raise UsageError(
+                f"--{name.replace('_', '-')} applies to the gibbs and unimodal heads, not to {args.policy}"
+            )
+    tau = resolved_tau(args)
+    if tau is not None and not tau > 0:
+        raise UsageError(f"--tau must be positive (got {tau})")
+    if args.learn_tau:
+        check_positive(args, "tau_min")
+        if not args.tau_min < args.tau_max:
+            raise UsageError(f"--tau-min ({args.tau_min}) must be below --tau-max ({args.tau_max})")
+        if not args.tau_min < tau < args.tau_max:
+            raise UsageError(
+                f"a learned temperature starts at --tau = {tau}, which must lie strictly between "
+                f"--tau-min {args.tau_min} and --tau-max {args.tau_max}"
+            )
+
+
 def check_run_args(args) -> None:
-    """The settings all training scripts share: the head, the budget, evaluation and saving."""
+    """The settings all training scripts share: every number finite, the seed, the discount, the
+    head, the budget, evaluation and saving."""
+    for name, value in vars(args).items():
+        if isinstance(value, float) and not math.isfinite(value):
+            raise UsageError(f"--{name.replace('_', '-')} must be a finite number (got {value})")
+    if not 0 <= args.seed < 2**32:  # numpy's seed range
+        raise UsageError(f"--seed must lie in [0, 2**32) (got {args.seed})")
+    for name in ("gamma", "gae_lambda"):
+        if not 0 <= getattr(args, name) <= 1:
+            raise UsageError(f"--{name.replace('_', '-')} must lie in [0, 1] (got {getattr(args, name)})")
     check_policy_args(args)
     check_positive(args, "total_timesteps", "num_envs", "num_steps", "torch_threads", "hidden_size",
                    "value_hidden_size", "eval_episodes", "final_eval_episodes", "save_every")  # fmt: skip
-    if args.eval_every < 0:
-        raise UsageError(f"--eval-every must not be negative (got {args.eval_every})")
+    check_positive(args, "eval_every", or_zero=True)
     if args.total_timesteps < args.num_envs * args.num_steps:
-        raise UsageError(f"--total-timesteps ({args.total_timesteps}) is below one rollout ({args.num_envs * args.num_steps} steps)")  # fmt: skip
+        raise UsageError(
+            f"--total-timesteps ({args.total_timesteps}) is below one rollout ({args.num_envs * args.num_steps} steps)"
+        )
 
 
 def setup_torch(args) -> torch.device:
@@ -798,169 +994,6 @@ def setup_torch(args) -> torch.device:
     if args.cuda and not torch.cuda.is_available():
         print("--cuda: no CUDA device is available, running on the CPU")
     return torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
-
-
-def make_env(env_id: str, render_mode: str | None = None) -> gym.Env:
-    """One environment whose actions are expressed in [-1, 1]^D (rescaled to its Box bounds)."""
-    try:
-        env = gym.make(env_id, render_mode=render_mode)
-    except gym.error.Error as error:
-        raise UsageError(f"cannot make environment {env_id!r}: {error}") from None
-    space = env.action_space
-    if not isinstance(space, gym.spaces.Box) or not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):
-        raise UsageError(f"{env_id} has the action space {space}; the heads need a bounded Box")
-    if not isinstance(env.observation_space, gym.spaces.Box) or len(env.observation_space.shape) != 1:
-        raise UsageError(f"{env_id} must have a flat Box observation space (got {env.observation_space})")
-    return gym.wrappers.RescaleAction(env, -np.ones(space.shape, np.float32), np.ones(space.shape, np.float32))
-
-
-def make_vector_env(args) -> gym.vector.VectorEnv:
-    # SAME_STEP autoreset: the step that ends an episode already returns the next episode's
-    # first observation, and the final one in infos["final_obs"]. (Gymnasium 1.x defaults to
-    # NEXT_STEP, where the step after a done is a fake reset transition with reward 0.)
-    make_env(args.env_id).close()  # a bad id fails here with a clear message
-    mode = gym.vector.AutoresetMode.SAME_STEP
-    envs = gym.vector.SyncVectorEnv([lambda: make_env(args.env_id)] * args.num_envs, autoreset_mode=mode)
-    return gym.wrappers.vector.RecordEpisodeStatistics(envs)  # undiscounted returns in infos["episode"]
-
-
-class RunningMeanStd:
-    """Running mean and variance of a stream of batches (parallel Welford / Chan et al.)."""
-
-    def __init__(self, shape: tuple[int, ...]):
-        self.mean, self.var, self.count = np.zeros(shape), np.ones(shape), 1e-4
-
-    def update(self, batch: np.ndarray) -> None:
-        batch_count = batch.shape[0]
-        batch_mean = batch.sum(0) / batch_count
-        batch_var = ((batch - batch_mean) ** 2).sum(0) / batch_count  # np.var is slower on the hot path
-        delta, total = batch_mean - self.mean, self.count + batch_count
-        self.mean = self.mean + delta * batch_count / total
-        self.var = (
-            self.var * self.count + batch_var * batch_count + delta**2 * self.count * batch_count / total
-        ) / total
-        self.count = total
-
-
-class Normalizer:
-    """Observation normalization (clipped to +-10) and reward scaling by the running standard
-    deviation of the discounted return. Its statistics are part of every checkpoint: a policy
-    evaluated with other statistics sees other observations."""
-
-    clip = 10.0
-
-    def __init__(self, obs_dim: int, num_envs: int, gamma: float):
-        self.obs_stats, self.return_stats = RunningMeanStd((obs_dim,)), RunningMeanStd(())
-        self.discounted_return, self.gamma = np.zeros(num_envs), gamma
-
-    def observation(self, obs: np.ndarray, update: bool) -> np.ndarray:
-        if update:
-            self.obs_stats.update(obs)
-        normalized = (obs - self.obs_stats.mean) / np.sqrt(self.obs_stats.var + 1e-8)
-        return np.clip(normalized, -self.clip, self.clip).astype(np.float32)
-
-    def reward(self, reward: np.ndarray, episode_end: np.ndarray) -> np.ndarray:
-        self.discounted_return = self.discounted_return * self.gamma + reward
-        self.return_stats.update(self.discounted_return)
-        self.discounted_return[episode_end] = 0.0
-        return np.clip(reward / np.sqrt(self.return_stats.var + 1e-8), -self.clip, self.clip).astype(np.float32)
-
-    def state_dict(self) -> dict:
-        return {"obs": vars(self.obs_stats).copy(), "return": vars(self.return_stats).copy()}
-
-    def load_state_dict(self, state: dict) -> None:
-        vars(self.obs_stats).update(state["obs"])
-        vars(self.return_stats).update(state["return"])
-
-
-@dataclass
-class Rollout:
-    """num_steps steps of every environment, each tensor of shape (num_steps, num_envs, ...);
-    samples are stored as float (bin indices are exact in float32)."""
-
-    obs: torch.Tensor
-    samples: torch.Tensor
-    rewards: torch.Tensor
-    episode_ends: torch.Tensor
-    next_obs: torch.Tensor  # where the next rollout starts
-
-
-def collect_rollout(agent, envs, normalizer, obs, num_steps: int, gamma: float) -> tuple[Rollout, list]:
-    """num_steps steps of every environment with actions sampled from the current policy, and
-    the (return, length) of each episode that ended meanwhile. Each step runs only what acting
-    needs, the policy at batch size 1: log-probabilities and values of the whole rollout are
-    one batched pass afterwards (compute_gae), a small fraction of the per-step cost."""
-    device, columns, episodes = obs.device, [], []
-    for _step in range(num_steps):
-        with torch.no_grad():
-            sample = agent.distribution(obs).sample()
-        raw_obs, reward, terminated, truncated, infos = envs.step(agent.head.to_unit_action(sample).cpu().numpy())
-        episode_end = terminated | truncated
-        scaled_reward = normalizer.reward(reward, episode_end)
-        next_obs = torch.as_tensor(normalizer.observation(raw_obs, update=True), device=device)
-        # A time limit is not a terminal state: bootstrap with the value of the final
-        # observation, r + gamma V(s_T), and cut the advantage chain there as for any end.
-        truncated_only = truncated & ~terminated
-        if truncated_only.any():
-            final_obs = normalizer.observation(np.stack(infos["final_obs"][truncated_only]), update=False)
-            with torch.no_grad():
-                final_value = agent.value(torch.as_tensor(final_obs, device=device)).cpu().numpy()
-            scaled_reward[truncated_only] += gamma * final_value
-        if "episode" in infos:
-            ended = infos["_episode"]
-            episodes += zip(infos["episode"]["r"][ended].tolist(), infos["episode"]["l"][ended].tolist(), strict=True)
-        columns.append((obs, sample.float(), scaled_reward, episode_end))
-        obs = next_obs
-    observations, samples, rewards, ends = zip(*columns, strict=True)
-    rewards, ends = (torch.as_tensor(np.stack(x), dtype=torch.float32, device=device) for x in (rewards, ends))
-    return Rollout(torch.stack(observations), torch.stack(samples), rewards, ends, next_obs=obs), episodes
-
-
-@dataclass
-class Batch:
-    """One rollout flattened over (step, environment), with the policy's log-probabilities and
-    values at collection time, and the advantages and returns."""
-
-    obs: torch.Tensor
-    samples: torch.Tensor
-    logprobs: torch.Tensor
-    values: torch.Tensor
-    advantages: torch.Tensor
-    returns: torch.Tensor
-
-
-def compute_gae(agent, rollout: Rollout, gamma: float, gae_lambda: float) -> Batch:
-    """Generalized advantage estimation (Schulman et al. 2016). With SAME_STEP autoreset the
-    value after an episode end belongs to the next episode, so it is masked out, never mixed in."""
-    obs, samples = rollout.obs.flatten(0, 1), rollout.samples.flatten(0, 1)
-    with torch.no_grad():
-        logprobs, flat_values = agent.distribution(obs).log_prob(samples), agent.value(obs)
-        following_value = agent.value(rollout.next_obs)
-    values = flat_values.view(rollout.rewards.shape)
-    advantages, last_advantage = torch.zeros_like(rollout.rewards), torch.zeros_like(following_value)
-    for t in reversed(range(len(rollout.rewards))):
-        not_end = 1.0 - rollout.episode_ends[t]
-        delta = rollout.rewards[t] + gamma * following_value * not_end - values[t]
-        last_advantage = delta + gamma * gae_lambda * not_end * last_advantage
-        advantages[t], following_value = last_advantage, values[t]
-    advantages = advantages.flatten()
-    return Batch(obs, samples, logprobs, flat_values, advantages, returns=flat_values + advantages)
-
-
-def evaluate(agent: Agent, normalizer: Normalizer, env: gym.Env, episodes: int, seed: int) -> list[float]:
-    """Deterministic actions, frozen normalization statistics, fixed episode seeds: the result
-    depends on the agent and the statistics only, not on the history of the run."""
-    returns, device = [], next(agent.parameters()).device
-    for episode in range(episodes):
-        (obs, _), episode_return, done = env.reset(seed=seed + 10_000 + episode), 0.0, False
-        while not done:
-            obs_tensor = torch.as_tensor(normalizer.observation(obs[None], update=False), device=device)
-            with torch.no_grad():
-                action = agent.deterministic_action(obs_tensor)[0].cpu().numpy()
-            obs, reward, terminated, truncated, _ = env.step(action)
-            episode_return, done = episode_return + float(reward), terminated or truncated
-        returns.append(episode_return)
-    return returns
 
 
 def record_video(agent: Agent, normalizer: Normalizer, args, run_dir: str) -> None:
@@ -979,6 +1012,11 @@ def record_video(agent: Agent, normalizer: Normalizer, args, run_dir: str) -> No
 # the rollouts, or the meaning of the saved statistics.
 CHECKPOINT_KEYS = ("env_id", "num_envs", "num_steps", "gamma", "policy", "num_bins", "tau", "learn_tau", "tau_min",
                    "tau_max", "unimodal_variant", "ordinal_variant", "hidden_size", "value_hidden_size")  # fmt: skip
+# What a resumed run may change: its budget, and where and how often it logs, evaluates and
+# saves. Every other setting is the checkpoint's own; given with --resume, it must agree.
+MAY_CHANGE_ON_RESUME = {"total_timesteps", "torch_threads", "cuda", "output_dir", "run_name", "resume", "eval_every",
+                        "eval_episodes", "final_eval_episodes", "capture_video", "save_model",
+                        "save_every"}  # fmt: skip
 
 
 def load_checkpoint(path: str, args=None) -> dict:
@@ -995,8 +1033,28 @@ def load_checkpoint(path: str, args=None) -> dict:
     if different:
         raise UsageError(f"checkpoint {path!r} was saved with other settings: {', '.join(different)}")
     if args is not None and args.total_timesteps // (args.num_envs * args.num_steps) <= checkpoint["iteration"]:
-        raise UsageError(f"--total-timesteps {args.total_timesteps} is not beyond the checkpoint's step {checkpoint['global_step']}")  # fmt: skip
+        raise UsageError(
+            f"--total-timesteps {args.total_timesteps} is not beyond the checkpoint's step {checkpoint['global_step']}"
+        )
     return checkpoint
+
+
+def resumed_settings(args, argv: list[str]):
+    """The settings of a resumed run: the checkpoint's own, except those of MAY_CHANGE_ON_RESUME
+    that the command line (argv) gives; any other setting it gives must agree with the checkpoint."""
+    saved = load_checkpoint(args.resume)["args"]
+    named = {token[2:].split("=")[0].replace("-", "_") for token in argv if token.startswith("--")}
+    given = {name[3:] if name.startswith("no_") and not hasattr(args, name) else name for name in named}
+    disagree = sorted(
+        name for name in given - MAY_CHANGE_ON_RESUME if saved.get(name, getattr(args, name)) != getattr(args, name)
+    )
+    if disagree:
+        settings = ", ".join(
+            f"--{name.replace('_', '-')} {saved[name]} (given {getattr(args, name)})" for name in disagree
+        )
+        raise UsageError(f"{args.resume!r} continues with its own settings; it was saved with {settings}")
+    kept = saved.keys() - given - {"output_dir", "run_name", "resume", "eval_checkpoint"}  # it stays in its folder
+    return replace(args, **{name: saved[name] for name in kept if hasattr(args, name)})
 
 
 def restore(checkpoint: dict, agent: Agent, normalizer: Normalizer) -> tuple[int, int]:
@@ -1011,10 +1069,16 @@ def restore(checkpoint: dict, agent: Agent, normalizer: Normalizer) -> tuple[int
 
 @dataclass
 class Run:
-    """What a run writes to and remembers between iterations for its logs; the first Ctrl-C or
-    SIGTERM sets stop_signal, and the run saves and stops at the end of that iteration."""
+    """What a run keeps from its start to its end besides the training loop's own variables:
+    what it evaluates and saves, where it writes, and what its logs remember between
+    iterations. The first Ctrl-C or SIGTERM sets stop_signal, and the run saves and stops at
+    the end of that iteration."""
 
     args: object
+    agent: Agent
+    normalizer: Normalizer
+    eval_env: gym.Env
+    algorithm_state: Callable[[], dict]  # the algorithm's own part of a checkpoint (its optimizer, ...)
     dir: str
     writer: object
     saves: bool  # a run that resumed, or was ever checkpointed, keeps checkpointing
@@ -1026,14 +1090,22 @@ class Run:
     recent_returns: deque = field(default_factory=lambda: deque(maxlen=20))
     stop_signal: int | None = None
 
+    @property
+    def num_iterations(self) -> int:
+        return self.args.total_timesteps // (self.args.num_envs * self.args.num_steps)
+
     def handle_signal(self, signum, frame):
-        if self.stop_signal is not None and signum == signal.SIGINT:
-            raise KeyboardInterrupt  # the second Ctrl-C: stop now, unsaved
+        if self.stop_signal is not None and signum == signal.SIGINT:  # the second Ctrl-C: stop now, unsaved
+            checkpoint = os.path.join(self.dir, "checkpoint.pt")
+            if os.path.exists(checkpoint):
+                raise KeyboardInterrupt(f"stopped without saving; the last checkpoint is {checkpoint} "
+                                        f"(continue with --resume {checkpoint})")  # fmt: skip
+            raise KeyboardInterrupt("stopped without saving; this run wrote no checkpoint")
         self.stop_signal = signum
         print(f"\n{signal.Signals(signum).name}: stopping after this iteration (Ctrl-C again: now)", flush=True)
 
 
-def start_run(args, agent, normalizer) -> tuple[Run, int, int, dict | None]:
+def start_run(args, agent, normalizer, eval_env, algorithm_state) -> tuple[Run, int, int, dict | None]:
     """With --resume, the saved state; the run folder (a resumed run continues in its own unless
     --run-name is given) with TensorBoard, purged of the events after the saved step; signals."""
     checkpoint = load_checkpoint(args.resume, args) if args.resume else None
@@ -1041,7 +1113,8 @@ def start_run(args, agent, normalizer) -> tuple[Run, int, int, dict | None]:
     if args.resume and not args.run_name:
         run_dir = os.path.dirname(os.path.abspath(args.resume))
     else:
-        run_dir = os.path.join(args.output_dir, args.run_name or f"{args.env_id}__{ALGORITHM}__{args.policy}__{args.seed}__{int(time.time())}")  # fmt: skip
+        default_name = f"{args.env_id}__{ALGORITHM}__{args.policy}__{args.seed}__{int(time.time())}"
+        run_dir = os.path.join(args.output_dir, args.run_name or default_name)
     try:
         os.makedirs(run_dir, exist_ok=True)
     except OSError as error:
@@ -1049,8 +1122,10 @@ def start_run(args, agent, normalizer) -> tuple[Run, int, int, dict | None]:
     from torch.utils.tensorboard import SummaryWriter  # imported here: importing the heads stays light
 
     writer = SummaryWriter(run_dir, purge_step=global_step + 1 if checkpoint else None)
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))  # fmt: skip
-    run = Run(args, run_dir, writer, saves=args.save_model or checkpoint is not None, start_step=global_step,
+    table = "\n".join(f"|{name}|{value}|" for name, value in asdict(args).items())
+    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+    run = Run(args, agent, normalizer, eval_env, algorithm_state, run_dir, writer,
+              saves=args.save_model or checkpoint is not None, start_step=global_step,
               earlier_seconds=checkpoint.get("wall_seconds", 0.0) if checkpoint else 0.0)  # fmt: skip
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, run.handle_signal)
@@ -1059,13 +1134,13 @@ def start_run(args, agent, normalizer) -> tuple[Run, int, int, dict | None]:
     return run, start_iteration, global_step, checkpoint["algorithm_state"] if checkpoint else None
 
 
-def save_checkpoint(run: Run, agent, normalizer, algorithm_state: dict, iteration: int, global_step: int) -> str:
+def save_checkpoint(run: Run, iteration: int, global_step: int) -> str:
     """Write to a temporary file and rename it over the old one: a crash or a full disk
     mid-write never leaves a truncated checkpoint, and the previous one stays."""
     path = os.path.join(run.dir, "checkpoint.pt")
     state = {"algorithm": ALGORITHM, "args": asdict(run.args), "iteration": iteration, "global_step": global_step,
-             "wall_seconds": run.earlier_seconds + time.time() - run.start_time,
-             "agent": agent.state_dict(), "normalizer": normalizer.state_dict(), "algorithm_state": algorithm_state,
+             "wall_seconds": run.earlier_seconds + time.time() - run.start_time, "agent": run.agent.state_dict(),
+             "normalizer": run.normalizer.state_dict(), "algorithm_state": run.algorithm_state(),
              "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state()}}  # fmt: skip
     try:
         torch.save(state, f"{path}.tmp")
@@ -1077,24 +1152,23 @@ def save_checkpoint(run: Run, agent, normalizer, algorithm_state: dict, iteratio
     return path
 
 
-def end_iteration(run: Run, agent, normalizer, eval_env, batch: Batch, episodes, scalars: dict, iteration: int,
-                  num_iterations: int, global_step: int, algorithm_state: dict) -> None:  # fmt: skip
+def end_iteration(run: Run, batch: Batch, episodes: list, scalars: dict, iteration: int, global_step: int) -> None:
     """Log the algorithm's scalars, the head diagnostics and the episodes; evaluate every
     --eval-every iterations; print the progress line; checkpoint, or stop after a signal."""
-    args, writer = run.args, run.writer
-    if args.eval_every > 0 and iteration % args.eval_every == 0 and iteration < num_iterations:
+    args, writer, agent = run.args, run.writer, run.agent
+    if args.eval_every > 0 and iteration % args.eval_every == 0 and iteration < run.num_iterations:
         eval_start = time.time()
-        run.last_eval = float(np.mean(evaluate(agent, normalizer, eval_env, args.eval_episodes, args.seed)))
-        run.eval_seconds += time.time() - eval_start
+        returns = evaluate(agent, run.normalizer, run.eval_env, args.eval_episodes, args.seed)
+        run.last_eval, run.eval_seconds = float(np.mean(returns)), run.eval_seconds + time.time() - eval_start
         writer.add_scalar("eval/episodic_return", run.last_eval, global_step)
     elapsed = time.time() - run.start_time
     steps_per_second = (global_step - run.start_step) / (elapsed - run.eval_seconds)
     with torch.no_grad():
-        scalars |= {
-            f"head/{name}": value for name, value in agent.head.diagnostics(agent.actor_torso(batch.obs)).items()
-        }
+        diagnostics = agent.head.diagnostics(agent.actor_torso(batch.obs))
+    scalars |= {f"head/{name}": value for name, value in diagnostics.items()}
     return_variance = batch.returns.var().item()  # 0 when every return is equal: nothing to explain
-    scalars["losses/explained_variance"] = 1 - (batch.returns - batch.values).var().item() / return_variance if return_variance > 0 else float("nan")  # fmt: skip
+    unexplained = (batch.returns - batch.values).var().item()
+    scalars["losses/explained_variance"] = 1 - unexplained / return_variance if return_variance > 0 else float("nan")
     for name, value in (scalars | {"charts/SPS": steps_per_second}).items():
         writer.add_scalar(name, value, global_step)
     for episode_return, episode_length in episodes:
@@ -1102,13 +1176,14 @@ def end_iteration(run: Run, agent, normalizer, eval_env, batch: Batch, episodes,
         writer.add_scalar("charts/episodic_length", episode_length, global_step)
         run.recent_returns.append(episode_return)
     # the ETA counts evaluations too: the wall time per iteration so far, times those left
-    eta = elapsed / (global_step - run.start_step) * (args.num_envs * args.num_steps) * (num_iterations - iteration)
+    steps_left = (args.num_envs * args.num_steps) * (run.num_iterations - iteration)
+    eta = elapsed / (global_step - run.start_step) * steps_left
     recent = f"{np.mean(run.recent_returns):9.1f}" if run.recent_returns else "        -"
     last_eval = f"{run.last_eval:9.1f}" if run.last_eval is not None else "        -"
-    print(f"iter {iteration:5d}/{num_iterations} | step {global_step:9d} | return {recent} | eval {last_eval} | "
+    print(f"iter {iteration:5d}/{run.num_iterations} | step {global_step:9d} | return {recent} | eval {last_eval} | "
           f"{steps_per_second:6.0f} steps/s | ETA {duration(eta)}", flush=True)  # fmt: skip
     if run.stop_signal is not None or (run.saves and iteration % args.save_every == 0):
-        path = save_checkpoint(run, agent, normalizer, algorithm_state, iteration, global_step)
+        path = save_checkpoint(run, iteration, global_step)
     if run.stop_signal is not None:  # the same command line, with --resume pointing at the new checkpoint
         argv = sys.argv[:]
         if "--resume" in argv:
@@ -1122,17 +1197,17 @@ def duration(seconds: float) -> str:
     return f"{int(seconds // 86400)}d {time.strftime('%H:%M:%S', time.gmtime(seconds))}"
 
 
-def finish_run(run: Run, agent, normalizer, eval_env, envs, global_step: int, algorithm_state: dict) -> dict:
+def finish_run(run: Run, envs, global_step: int) -> dict:
     """The final deterministic evaluation, the last checkpoint, an optional video, summary.json."""
-    args = run.args
-    eval_start, returns = time.time(), evaluate(agent, normalizer, eval_env, args.final_eval_episodes, args.seed)
+    args, agent = run.args, run.agent
+    eval_start = time.time()
+    returns = evaluate(agent, run.normalizer, run.eval_env, args.final_eval_episodes, args.seed)
     run.eval_seconds += time.time() - eval_start
     run.writer.add_scalar("eval/episodic_return", float(np.mean(returns)), global_step)
     if run.saves:
-        iteration = args.total_timesteps // (args.num_envs * args.num_steps)
-        save_checkpoint(run, agent, normalizer, algorithm_state, iteration, global_step)
+        save_checkpoint(run, run.num_iterations, global_step)
     if args.capture_video:
-        record_video(agent, normalizer, args, run.dir)
+        record_video(agent, run.normalizer, args, run.dir)
     seconds = time.time() - run.start_time  # since the start or the resume
     summary = {"args": asdict(args), "algorithm": ALGORITHM, "device": str(next(agent.parameters()).device),
                "global_step": global_step, "final_eval_mean": float(np.mean(returns)),
@@ -1143,7 +1218,7 @@ def finish_run(run: Run, agent, normalizer, eval_env, envs, global_step: int, al
         json.dump(summary, file, indent=2)
     print(f"final deterministic evaluation: {summary['final_eval_mean']:.1f} +- {summary['final_eval_std']:.1f} over "
           f"{len(returns)} episodes; {summary['steps_per_second']:.0f} steps/s; run folder {run.dir}")  # fmt: skip
-    for closable in (run.writer, envs, eval_env):
+    for closable in (run.writer, envs, run.eval_env):
         closable.close()
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
@@ -1152,6 +1227,8 @@ def finish_run(run: Run, agent, normalizer, eval_env, envs, global_step: int, al
 
 def evaluate_checkpoint(args) -> None:
     """--eval-checkpoint: rebuild the agent with the checkpoint's own settings and evaluate it."""
+    if args.resume:
+        raise UsageError("--resume and --eval-checkpoint exclude each other: give one (evaluate, or continue training)")
     checkpoint = load_checkpoint(args.eval_checkpoint)
     try:
         saved = Args(**checkpoint["args"])
@@ -1174,19 +1251,19 @@ def main(train) -> None:
         if args.eval_checkpoint:
             evaluate_checkpoint(args)
         else:
-            train(args)
+            train(resumed_settings(args, sys.argv[1:]) if args.resume else args)
     except UsageError as error:
         print(f"error: {error}", file=sys.stderr)
         sys.exit(2)
     except RunError as error:
         print(f"error: {error}; stopped, any earlier checkpoint is kept", file=sys.stderr)
         sys.exit(1)
-    except KeyboardInterrupt:
-        print("stopped without saving", file=sys.stderr)
+    except KeyboardInterrupt as stop:
+        print(str(stop) or "stopped without saving", file=sys.stderr)
         sys.exit(130)
 
 
-# ============================== end of run helpers ====================================
+# ============================== end of plumbing =======================================
 
 
 if __name__ == "__main__":

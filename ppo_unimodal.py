@@ -31,7 +31,8 @@ import signal
 import sys
 import time
 from collections import deque
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
 from typing import Literal
 
 import gymnasium as gym
@@ -117,9 +118,6 @@ class Args:
     """global gradient norm clipping"""
     target_kl: float | None = None
     """stop the epochs of an update early once the approximate KL exceeds this"""
-    compile: bool = False
-    """torch.compile the minibatch loss (forward and backward), after 5-25 s of compilation; not faster
-    than eager in README's measurements; falls back to eager mode where compilation fails"""
 
     # --- evaluation, checkpoints ---
     eval_every: int = 10
@@ -145,22 +143,12 @@ ALGORITHM = "ppo"
 
 # ======================================================================================
 # Policy heads. This block (down to the "end of policy heads" line) is copied verbatim
-# into every script of the project; tests/test_copies.py keeps the copies identical.
+# into every training script; tests/test_copies.py keeps the copies identical.
 # Every head turns torso features into a torch Distribution over its own sample space
 # (Gaussian/Beta variates or bin indices) and maps samples to actions in [-1, 1]^D.
 # ======================================================================================
 
 DEFAULT_TAU = {"unimodal": 2.5, "gibbs": 1.5}  # the paper's settings
-
-
-class UsageError(Exception):
-    """Bad input from the user: printed as one line, the script exits with status 2."""
-
-
-def check_positive(args, *names: str) -> None:
-    for name in names:
-        if not getattr(args, name) > 0:  # "not > 0" also rejects NaN
-            raise UsageError(f"--{name.replace('_', '-')} must be positive (got {getattr(args, name)})")
 
 
 def resolved_tau(args) -> float | None:
@@ -174,27 +162,6 @@ def resolved_tau(args) -> float | None:
     if args.learn_tau and not args.tau_min < tau < args.tau_max:
         return (args.tau_min + args.tau_max) / 2  # gibbs' 1.5 sits on the paper's lower bound
     return tau
-
-
-def check_policy_args(args) -> None:
-    """Reject head settings that have no meaning, with a message that says why."""
-    if args.policy in ("gibbs", "ordinal", "unimodal") and args.num_bins < 2:
-        raise UsageError(f"--num-bins must be at least 2 (got {args.num_bins})")
-    for name in ("tau", "learn_tau"):
-        if getattr(args, name) not in (None, False) and args.policy not in DEFAULT_TAU:
-            raise UsageError(
-                f"--{name.replace('_', '-')} applies to the gibbs and unimodal heads, not to {args.policy}"
-            )
-    tau = resolved_tau(args)
-    if tau is not None and not tau > 0:
-        raise UsageError(f"--tau must be positive (got {tau})")
-    if args.learn_tau:
-        check_positive(args, "tau_min")
-        if not args.tau_min < args.tau_max:
-            raise UsageError(f"--tau-min ({args.tau_min}) must be below --tau-max ({args.tau_max})")
-        if not args.tau_min < tau < args.tau_max:
-            raise UsageError(f"a learned temperature starts at --tau = {tau}, which must lie strictly between "
-                             f"--tau-min {args.tau_min} and --tau-max {args.tau_max}")  # fmt: skip
 
 
 def layer_init(layer: nn.Linear, std: float = math.sqrt(2), bias: float = 0.0) -> nn.Linear:
@@ -467,169 +434,11 @@ class Agent(nn.Module):
 # ============================== end of policy heads ===================================
 
 
-def check_args(args: Args) -> None:
-    """Every setting PPO cannot use, as one line (tyro already rejects unknown choices)."""
-    check_run_args(args)
-    check_positive(args, "learning_rate", "num_minibatches", "update_epochs", "clip_coef", "max_grad_norm")
-    batch_size = args.num_envs * args.num_steps
-    if batch_size % args.num_minibatches or batch_size // args.num_minibatches < 2:
-        raise UsageError(f"--num-minibatches ({args.num_minibatches}) must divide the rollout of {batch_size} "
-                         "steps into minibatches of at least 2 samples")  # fmt: skip
-
-
-def ppo_loss(agent: Agent, obs, samples, old_logprobs, advantages, old_values, returns, args: Args):
-    """The clipped surrogate, the (clipped) value loss and the entropy bonus of one minibatch, the
-    same for every head: only log_prob (and entropy) of its distribution enter. Returns the total
-    loss, its policy and value parts and log(pi / pi_old) of each sample."""
-    dist = agent.distribution(obs)
-    log_ratio = dist.log_prob(samples) - old_logprobs
-    ratio = log_ratio.exp()
-    if args.norm_adv:
-        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-    clipped_ratio = ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)
-    policy_loss = torch.max(-advantages * ratio, -advantages * clipped_ratio).mean()
-    new_values = agent.value(obs)
-    value_loss = (new_values - returns) ** 2
-    if args.clip_vloss:
-        clipped_values = old_values + (new_values - old_values).clamp(-args.clip_coef, args.clip_coef)
-        value_loss = torch.max(value_loss, (clipped_values - returns) ** 2)
-    value_loss = 0.5 * value_loss.mean()
-    loss = policy_loss + args.vf_coef * value_loss
-    if args.ent_coef:  # the entropy's graph costs a backward pass through it: only when it counts
-        loss = loss - args.ent_coef * dist.entropy().mean()
-    return loss, policy_loss, value_loss, log_ratio
-
-
-def compiled(function, enabled: bool):
-    """torch.compile(function) when enabled. A 2 x 128 MLP at batch 64 spends most of its time
-    in per-operation overhead, which compilation can fuse (on a 2-core CPU it did not pay, README).
-    Where it cannot compile (no C++ compiler, an unsupported Python), the first call says so in
-    one line and runs eagerly."""
-    if not enabled:
-        return function
-    current = torch.compile(function)
-
-    def call(*args):
-        nonlocal current
-        try:
-            return current(*args)
-        except Exception as error:  # noqa: BLE001 - any compiler failure falls back the same way
-            if current is function:
-                raise
-            print(f"--compile: torch.compile is not available here ({type(error).__name__}); running eagerly")
-            current = function
-            return function(*args)
-
-    return call
-
-
-def train(args: Args) -> dict:
-    # --- set-up: environments, agent, optimizer; with --resume, their saved state ---
-    check_args(args)
-    device = setup_torch(args)
-    envs, eval_env = make_vector_env(args), make_env(args.env_id)
-    obs_dim, action_dim = eval_env.observation_space.shape[0], eval_env.action_space.shape[0]
-    agent = Agent(obs_dim, action_dim, args).to(device)
-    normalizer = Normalizer(obs_dim, args.num_envs, args.gamma)
-    # fused: the whole Adam update in one kernel; on the CPU the foreach path still loops over
-    # the parameter tensors, about 0.3 ms of each Humanoid minibatch step (profile_step.py).
-    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
-    loss_function = compiled(ppo_loss, args.compile)
-    run, start_iteration, global_step, saved = start_run(args, agent, normalizer)
-    if saved:
-        optimizer.load_state_dict(saved["optimizer"])
-    batch_size = args.num_envs * args.num_steps
-    minibatch_size, num_iterations = batch_size // args.num_minibatches, args.total_timesteps // batch_size
-    raw_obs, _ = envs.reset(seed=args.seed + global_step)  # a resumed run starts fresh episodes
-    next_obs = torch.as_tensor(normalizer.observation(raw_obs, update=True), device=device)
-
-    for iteration in range(start_iteration + 1, num_iterations + 1):
-        if args.anneal_lr:
-            optimizer.param_groups[0]["lr"] = args.learning_rate * (1.0 - (iteration - 1.0) / num_iterations)
-
-        # --- rollout (a time limit bootstraps r + gamma V(s_T)), then GAE advantages ---
-        rollout, episodes = collect_rollout(agent, envs, normalizer, next_obs, args.num_steps, args.gamma)
-        next_obs, global_step = rollout.next_obs, global_step + batch_size
-        batch = compute_gae(agent, rollout, args.gamma, args.gae_lambda)
-
-        # --- PPO-clip update: epochs of shuffled minibatches, each one Adam step on ppo_loss ---
-        clip_fractions = []
-        for _epoch in range(args.update_epochs):
-            # one shuffled copy per epoch, minibatches are views of it: 6 gathers per epoch, not per minibatch
-            permutation = torch.randperm(batch_size, device=device)
-            fields = (batch.obs, batch.samples, batch.logprobs, batch.advantages, batch.values, batch.returns)
-            shuffled = [tensor[permutation] for tensor in fields]
-            for start in range(0, batch_size, minibatch_size):
-                minibatch = [tensor[start : start + minibatch_size] for tensor in shuffled]
-                loss, policy_loss, value_loss, log_ratio = loss_function(agent, *minibatch, args)
-                optimizer.zero_grad()
-                loss.backward()
-                grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm, foreach=True)
-                check_finite(iteration, gradient_norm=grad_norm)  # a non-finite loss shows here too
-                optimizer.step()
-                with torch.no_grad():
-                    ratio = log_ratio.exp()
-                    old_approx_kl = (-log_ratio).mean()
-                    approx_kl = ((ratio - 1) - log_ratio).mean()  # k3 estimator, unbiased and >= 0
-                    clip_fractions.append(((ratio - 1.0).abs() > args.clip_coef).float().mean())
-            if args.target_kl is not None and approx_kl > args.target_kl:
-                break
-
-        # --- log, evaluate, checkpoint ---
-        with torch.no_grad():
-            entropy = agent.distribution(batch.obs).entropy().mean()  # of the updated policy
-        scalars = {
-            "charts/learning_rate": optimizer.param_groups[0]["lr"],
-            "losses/value_loss": value_loss.item(),
-            "losses/policy_loss": policy_loss.item(),
-            "losses/entropy": entropy.item(),
-            "losses/old_approx_kl": old_approx_kl.item(),
-            "losses/approx_kl": approx_kl.item(),
-            "losses/clipfrac": torch.stack(clip_fractions).mean().item(),
-        }
-        end_iteration(run, agent, normalizer, eval_env, batch, episodes, scalars, iteration, num_iterations,
-                      global_step, {"optimizer": optimizer.state_dict()})  # fmt: skip
-
-    return finish_run(run, agent, normalizer, eval_env, envs, global_step, {"optimizer": optimizer.state_dict()})
-
-
 # ======================================================================================
-# Rollouts, environments, normalization, evaluation, checkpoints. This block (down to
-# the "end of run helpers" line) is copied verbatim into every training script and kept
-# identical by tests/test_copies.py: the three algorithms share it to the letter.
+# The on-policy core: environments, normalization, the rollout, GAE, evaluation. This
+# block (down to the "end of on-policy core" line) is copied verbatim into every training
+# script and kept identical by tests/test_copies.py: the three algorithms share it.
 # ======================================================================================
-
-
-class RunError(Exception):
-    """A loss or gradient became NaN or infinite, or a checkpoint could not be written: the
-    run stops with status 1 and keeps its last good checkpoint."""
-
-
-def check_finite(iteration: int, **quantities: torch.Tensor) -> None:
-    for name, value in quantities.items():
-        if not torch.isfinite(value).all():
-            raise RunError(f"non-finite {name.replace('_', ' ')} at iteration {iteration}")
-
-
-def check_run_args(args) -> None:
-    """The settings all training scripts share: the head, the budget, evaluation and saving."""
-    check_policy_args(args)
-    check_positive(args, "total_timesteps", "num_envs", "num_steps", "torch_threads", "hidden_size",
-                   "value_hidden_size", "eval_episodes", "final_eval_episodes", "save_every")  # fmt: skip
-    if args.eval_every < 0:
-        raise UsageError(f"--eval-every must not be negative (got {args.eval_every})")
-    if args.total_timesteps < args.num_envs * args.num_steps:
-        raise UsageError(f"--total-timesteps ({args.total_timesteps}) is below one rollout ({args.num_envs * args.num_steps} steps)")  # fmt: skip
-
-
-def setup_torch(args) -> torch.device:
-    """Threads and seeds; the device the networks run on, said aloud when --cuda cannot be had."""
-    torch.set_num_threads(args.torch_threads)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    if args.cuda and not torch.cuda.is_available():
-        print("--cuda: no CUDA device is available, running on the CPU")
-    return torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
 
 
 def make_env(env_id: str, render_mode: str | None = None) -> gym.Env:
@@ -721,7 +530,7 @@ def collect_rollout(agent, envs, normalizer, obs, num_steps: int, gamma: float) 
     """num_steps steps of every environment with actions sampled from the current policy, and
     the (return, length) of each episode that ended meanwhile. Each step runs only what acting
     needs, the policy at batch size 1: log-probabilities and values of the whole rollout are
-    one batched pass afterwards (compute_gae), a small fraction of the per-step cost."""
+    one batched pass afterwards (logprobs_values_and_gae), a small fraction of the per-step cost."""
     device, columns, episodes = obs.device, [], []
     for _step in range(num_steps):
         with torch.no_grad():
@@ -761,9 +570,11 @@ class Batch:
     returns: torch.Tensor
 
 
-def compute_gae(agent, rollout: Rollout, gamma: float, gae_lambda: float) -> Batch:
-    """Generalized advantage estimation (Schulman et al. 2016). With SAME_STEP autoreset the
-    value after an episode end belongs to the next episode, so it is masked out, never mixed in."""
+def logprobs_values_and_gae(agent, rollout: Rollout, gamma: float, gae_lambda: float) -> Batch:
+    """The rollout as a batch: the log-probabilities and values of the policy that collected it
+    (one batched pass, no gradient), then generalized advantage estimation (Schulman et al. 2016)
+    and the lambda-returns. With SAME_STEP autoreset the value after an episode end belongs to
+    the next episode, so it is masked out, never mixed in."""
     obs, samples = rollout.obs.flatten(0, 1), rollout.samples.flatten(0, 1)
     with torch.no_grad():
         logprobs, flat_values = agent.distribution(obs).log_prob(samples), agent.value(obs)
@@ -795,6 +606,200 @@ def evaluate(agent: Agent, normalizer: Normalizer, env: gym.Env, episodes: int, 
     return returns
 
 
+# ============================== end of on-policy core =================================
+
+
+def check_args(args: Args) -> None:
+    """Every setting PPO cannot use, as one line (tyro already rejects unknown choices)."""
+    check_run_args(args)
+    check_positive(args, "learning_rate", "num_minibatches", "update_epochs", "clip_coef", "max_grad_norm")
+    check_positive(args, "vf_coef", "ent_coef", or_zero=True)
+    if args.target_kl is not None:
+        check_positive(args, "target_kl")
+    batch_size = args.num_envs * args.num_steps
+    if batch_size % args.num_minibatches or batch_size // args.num_minibatches < 2:
+        raise UsageError(f"--num-minibatches ({args.num_minibatches}) must divide the rollout of {batch_size} "
+                         "steps into minibatches of at least 2 samples")  # fmt: skip
+
+
+def ppo_loss(agent: Agent, obs, samples, old_logprobs, advantages, old_values, returns, args: Args):
+    """The clipped surrogate, the (clipped) value loss and the entropy bonus of one minibatch, the
+    same for every head: only log_prob (and entropy) of its distribution enter. Returns the total
+    loss, its policy and value parts and log(pi / pi_old) of each sample."""
+    dist = agent.distribution(obs)
+    log_ratio = dist.log_prob(samples) - old_logprobs
+    ratio = log_ratio.exp()
+    if args.norm_adv:
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    clipped_ratio = ratio.clamp(1 - args.clip_coef, 1 + args.clip_coef)
+    policy_loss = torch.max(-advantages * ratio, -advantages * clipped_ratio).mean()
+    new_values = agent.value(obs)
+    value_loss = (new_values - returns) ** 2
+    if args.clip_vloss:
+        clipped_values = old_values + (new_values - old_values).clamp(-args.clip_coef, args.clip_coef)
+        value_loss = torch.max(value_loss, (clipped_values - returns) ** 2)
+    value_loss = 0.5 * value_loss.mean()
+    loss = policy_loss + args.vf_coef * value_loss
+    if args.ent_coef:  # the entropy's graph costs a backward pass through it: only when it counts
+        loss = loss - args.ent_coef * dist.entropy().mean()
+    return loss, policy_loss, value_loss, log_ratio
+
+
+def train(args: Args) -> dict:
+    # --- set-up: environments, agent, optimizer; with --resume, their saved state ---
+    check_args(args)
+    device = setup_torch(args)
+    envs, eval_env = make_vector_env(args), make_env(args.env_id)
+    obs_dim, action_dim = eval_env.observation_space.shape[0], eval_env.action_space.shape[0]
+    agent = Agent(obs_dim, action_dim, args).to(device)
+    normalizer = Normalizer(obs_dim, args.num_envs, args.gamma)
+    # fused: the whole Adam update in one kernel; on the CPU the foreach path still loops over
+    # the parameter tensors, about 0.3 ms of each Humanoid minibatch step (profile_step.py).
+    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
+    run, start_iteration, global_step, saved = start_run(
+        args, agent, normalizer, eval_env, lambda: {"optimizer": optimizer.state_dict()}
+    )
+    if saved:
+        optimizer.load_state_dict(saved["optimizer"])
+    batch_size = args.num_envs * args.num_steps
+    minibatch_size, num_iterations = batch_size // args.num_minibatches, args.total_timesteps // batch_size
+    raw_obs, _ = envs.reset(seed=args.seed + global_step)  # a resumed run starts fresh episodes
+    next_obs = torch.as_tensor(normalizer.observation(raw_obs, update=True), device=device)
+
+    for iteration in range(start_iteration + 1, num_iterations + 1):
+        if args.anneal_lr:
+            optimizer.param_groups[0]["lr"] = args.learning_rate * (1.0 - (iteration - 1.0) / num_iterations)
+
+        # --- rollout (a time limit bootstraps r + gamma V(s_T)), then GAE advantages ---
+        rollout, episodes = collect_rollout(agent, envs, normalizer, next_obs, args.num_steps, args.gamma)
+        next_obs, global_step = rollout.next_obs, global_step + batch_size
+        batch = logprobs_values_and_gae(agent, rollout, args.gamma, args.gae_lambda)
+
+        # --- PPO-clip update: epochs of shuffled minibatches, each one Adam step on ppo_loss ---
+        clip_fractions = []
+        for _epoch in range(args.update_epochs):
+            # one shuffled copy per epoch, minibatches are views of it: 6 gathers per epoch, not per minibatch
+            permutation = torch.randperm(batch_size, device=device)
+            fields = (batch.obs, batch.samples, batch.logprobs, batch.advantages, batch.values, batch.returns)
+            shuffled = [tensor[permutation] for tensor in fields]
+            for start in range(0, batch_size, minibatch_size):
+                minibatch = [tensor[start : start + minibatch_size] for tensor in shuffled]
+                loss, policy_loss, value_loss, log_ratio = ppo_loss(agent, *minibatch, args)
+                optimizer.zero_grad()
+                loss.backward()
+                grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm, foreach=True)
+                check_finite(iteration, gradient_norm=grad_norm)  # a non-finite loss shows here too
+                optimizer.step()
+                with torch.no_grad():
+                    ratio = log_ratio.exp()
+                    old_approx_kl = (-log_ratio).mean()
+                    approx_kl = ((ratio - 1) - log_ratio).mean()  # k3 estimator, unbiased and >= 0
+                    clip_fractions.append(((ratio - 1.0).abs() > args.clip_coef).float().mean())
+            if args.target_kl is not None and approx_kl > args.target_kl:
+                break
+
+        # --- log, evaluate, checkpoint ---
+        with torch.no_grad():
+            entropy = agent.distribution(batch.obs).entropy().mean()  # of the updated policy
+        scalars = {
+            "charts/learning_rate": optimizer.param_groups[0]["lr"],
+            "losses/value_loss": value_loss.item(),
+            "losses/policy_loss": policy_loss.item(),
+            "losses/entropy": entropy.item(),
+            "losses/old_approx_kl": old_approx_kl.item(),
+            "losses/approx_kl": approx_kl.item(),
+            "losses/clipfrac": torch.stack(clip_fractions).mean().item(),
+        }
+        end_iteration(run, batch, episodes, scalars, iteration, global_step)
+
+    return finish_run(run, envs, global_step)
+
+
+# ======================================================================================
+# Plumbing: argument checks, the run folder and its logs, checkpoints and resume, signals,
+# the progress line, summary.json, --eval-checkpoint and main. This block (down to the
+# "end of plumbing" line) is copied verbatim into every training script and kept
+# identical by tests/test_copies.py.
+# ======================================================================================
+
+
+class UsageError(Exception):
+    """Bad input from the user: printed as one line, the script exits with status 2."""
+
+
+class RunError(Exception):
+    """A loss or gradient became NaN or infinite, or a checkpoint could not be written: the
+    run stops with status 1 and keeps its last good checkpoint."""
+
+
+def check_finite(iteration: int, **quantities: torch.Tensor) -> None:
+    for name, value in quantities.items():
+        if not torch.isfinite(value).all():
+            raise RunError(f"non-finite {name.replace('_', ' ')} at iteration {iteration}")
+
+
+def check_positive(args, *names: str, or_zero: bool = False) -> None:
+    for name in names:
+        value = getattr(args, name)
+        if not (value >= 0 if or_zero else value > 0):  # "not" also rejects NaN
+            kind = "must not be negative" if or_zero else "must be positive"
+            raise UsageError(f"--{name.replace('_', '-')} {kind} (got {value})")
+
+
+def check_policy_args(args) -> None:
+    """Reject head settings that have no meaning, with a message that says why."""
+    if args.policy in ("gibbs", "ordinal", "unimodal") and args.num_bins < 2:
+        raise UsageError(f"--num-bins must be at least 2 (got {args.num_bins})")
+    for name in ("tau", "learn_tau"):
+        if getattr(args, name) not in (None, False) and args.policy not in DEFAULT_TAU:
+            raise UsageError(
+                f"--{name.replace('_', '-')} applies to the gibbs and unimodal heads, not to {args.policy}"
+            )
+    tau = resolved_tau(args)
+    if tau is not None and not tau > 0:
+        raise UsageError(f"--tau must be positive (got {tau})")
+    if args.learn_tau:
+        check_positive(args, "tau_min")
+        if not args.tau_min < args.tau_max:
+            raise UsageError(f"--tau-min ({args.tau_min}) must be below --tau-max ({args.tau_max})")
+        if not args.tau_min < tau < args.tau_max:
+            raise UsageError(
+                f"a learned temperature starts at --tau = {tau}, which must lie strictly between "
+                f"--tau-min {args.tau_min} and --tau-max {args.tau_max}"
+            )
+
+
+def check_run_args(args) -> None:
+    """The settings all training scripts share: every number finite, the seed, the discount, the
+    head, the budget, evaluation and saving."""
+    for name, value in vars(args).items():
+        if isinstance(value, float) and not math.isfinite(value):
+            raise UsageError(f"--{name.replace('_', '-')} must be a finite number (got {value})")
+    if not 0 <= args.seed < 2**32:  # numpy's seed range
+        raise UsageError(f"--seed must lie in [0, 2**32) (got {args.seed})")
+    for name in ("gamma", "gae_lambda"):
+        if not 0 <= getattr(args, name) <= 1:
+            raise UsageError(f"--{name.replace('_', '-')} must lie in [0, 1] (got {getattr(args, name)})")
+    check_policy_args(args)
+    check_positive(args, "total_timesteps", "num_envs", "num_steps", "torch_threads", "hidden_size",
+                   "value_hidden_size", "eval_episodes", "final_eval_episodes", "save_every")  # fmt: skip
+    check_positive(args, "eval_every", or_zero=True)
+    if args.total_timesteps < args.num_envs * args.num_steps:
+        raise UsageError(
+            f"--total-timesteps ({args.total_timesteps}) is below one rollout ({args.num_envs * args.num_steps} steps)"
+        )
+
+
+def setup_torch(args) -> torch.device:
+    """Threads and seeds; the device the networks run on, said aloud when --cuda cannot be had."""
+    torch.set_num_threads(args.torch_threads)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    if args.cuda and not torch.cuda.is_available():
+        print("--cuda: no CUDA device is available, running on the CPU")
+    return torch.device("cuda" if args.cuda and torch.cuda.is_available() else "cpu")
+
+
 def record_video(agent: Agent, normalizer: Normalizer, args, run_dir: str) -> None:
     """One deterministic episode to <run>/videos; optional, since rendering needs moviepy and a
     headless OpenGL backend (e.g. MUJOCO_GL=egl or osmesa) that a machine may not have."""
@@ -811,6 +816,11 @@ def record_video(agent: Agent, normalizer: Normalizer, args, run_dir: str) -> No
 # the rollouts, or the meaning of the saved statistics.
 CHECKPOINT_KEYS = ("env_id", "num_envs", "num_steps", "gamma", "policy", "num_bins", "tau", "learn_tau", "tau_min",
                    "tau_max", "unimodal_variant", "ordinal_variant", "hidden_size", "value_hidden_size")  # fmt: skip
+# What a resumed run may change: its budget, and where and how often it logs, evaluates and
+# saves. Every other setting is the checkpoint's own; given with --resume, it must agree.
+MAY_CHANGE_ON_RESUME = {"total_timesteps", "torch_threads", "cuda", "output_dir", "run_name", "resume", "eval_every",
+                        "eval_episodes", "final_eval_episodes", "capture_video", "save_model",
+                        "save_every"}  # fmt: skip
 
 
 def load_checkpoint(path: str, args=None) -> dict:
@@ -827,8 +837,28 @@ def load_checkpoint(path: str, args=None) -> dict:
     if different:
         raise UsageError(f"checkpoint {path!r} was saved with other settings: {', '.join(different)}")
     if args is not None and args.total_timesteps // (args.num_envs * args.num_steps) <= checkpoint["iteration"]:
-        raise UsageError(f"--total-timesteps {args.total_timesteps} is not beyond the checkpoint's step {checkpoint['global_step']}")  # fmt: skip
+        raise UsageError(
+            f"--total-timesteps {args.total_timesteps} is not beyond the checkpoint's step {checkpoint['global_step']}"
+        )
     return checkpoint
+
+
+def resumed_settings(args, argv: list[str]):
+    """The settings of a resumed run: the checkpoint's own, except those of MAY_CHANGE_ON_RESUME
+    that the command line (argv) gives; any other setting it gives must agree with the checkpoint."""
+    saved = load_checkpoint(args.resume)["args"]
+    named = {token[2:].split("=")[0].replace("-", "_") for token in argv if token.startswith("--")}
+    given = {name[3:] if name.startswith("no_") and not hasattr(args, name) else name for name in named}
+    disagree = sorted(
+        name for name in given - MAY_CHANGE_ON_RESUME if saved.get(name, getattr(args, name)) != getattr(args, name)
+    )
+    if disagree:
+        settings = ", ".join(
+            f"--{name.replace('_', '-')} {saved[name]} (given {getattr(args, name)})" for name in disagree
+        )
+        raise UsageError(f"{args.resume!r} continues with its own settings; it was saved with {settings}")
+    kept = saved.keys() - given - {"output_dir", "run_name", "resume", "eval_checkpoint"}  # it stays in its folder
+    return replace(args, **{name: saved[name] for name in kept if hasattr(args, name)})
 
 
 def restore(checkpoint: dict, agent: Agent, normalizer: Normalizer) -> tuple[int, int]:
@@ -843,10 +873,16 @@ def restore(checkpoint: dict, agent: Agent, normalizer: Normalizer) -> tuple[int
 
 @dataclass
 class Run:
-    """What a run writes to and remembers between iterations for its logs; the first Ctrl-C or
-    SIGTERM sets stop_signal, and the run saves and stops at the end of that iteration."""
+    """What a run keeps from its start to its end besides the training loop's own variables:
+    what it evaluates and saves, where it writes, and what its logs remember between
+    iterations. The first Ctrl-C or SIGTERM sets stop_signal, and the run saves and stops at
+    the end of that iteration."""
 
     args: object
+    agent: Agent
+    normalizer: Normalizer
+    eval_env: gym.Env
+    algorithm_state: Callable[[], dict]  # the algorithm's own part of a checkpoint (its optimizer, ...)
     dir: str
     writer: object
     saves: bool  # a run that resumed, or was ever checkpointed, keeps checkpointing
@@ -858,14 +894,22 @@ class Run:
     recent_returns: deque = field(default_factory=lambda: deque(maxlen=20))
     stop_signal: int | None = None
 
+    @property
+    def num_iterations(self) -> int:
+        return self.args.total_timesteps // (self.args.num_envs * self.args.num_steps)
+
     def handle_signal(self, signum, frame):
-        if self.stop_signal is not None and signum == signal.SIGINT:
-            raise KeyboardInterrupt  # the second Ctrl-C: stop now, unsaved
+        if self.stop_signal is not None and signum == signal.SIGINT:  # the second Ctrl-C: stop now, unsaved
+            checkpoint = os.path.join(self.dir, "checkpoint.pt")
+            if os.path.exists(checkpoint):
+                raise KeyboardInterrupt(f"stopped without saving; the last checkpoint is {checkpoint} "
+                                        f"(continue with --resume {checkpoint})")  # fmt: skip
+            raise KeyboardInterrupt("stopped without saving; this run wrote no checkpoint")
         self.stop_signal = signum
         print(f"\n{signal.Signals(signum).name}: stopping after this iteration (Ctrl-C again: now)", flush=True)
 
 
-def start_run(args, agent, normalizer) -> tuple[Run, int, int, dict | None]:
+def start_run(args, agent, normalizer, eval_env, algorithm_state) -> tuple[Run, int, int, dict | None]:
     """With --resume, the saved state; the run folder (a resumed run continues in its own unless
     --run-name is given) with TensorBoard, purged of the events after the saved step; signals."""
     checkpoint = load_checkpoint(args.resume, args) if args.resume else None
@@ -873,7 +917,8 @@ def start_run(args, agent, normalizer) -> tuple[Run, int, int, dict | None]:
     if args.resume and not args.run_name:
         run_dir = os.path.dirname(os.path.abspath(args.resume))
     else:
-        run_dir = os.path.join(args.output_dir, args.run_name or f"{args.env_id}__{ALGORITHM}__{args.policy}__{args.seed}__{int(time.time())}")  # fmt: skip
+        default_name = f"{args.env_id}__{ALGORITHM}__{args.policy}__{args.seed}__{int(time.time())}"
+        run_dir = os.path.join(args.output_dir, args.run_name or default_name)
     try:
         os.makedirs(run_dir, exist_ok=True)
     except OSError as error:
@@ -881,8 +926,10 @@ def start_run(args, agent, normalizer) -> tuple[Run, int, int, dict | None]:
     from torch.utils.tensorboard import SummaryWriter  # imported here: importing the heads stays light
 
     writer = SummaryWriter(run_dir, purge_step=global_step + 1 if checkpoint else None)
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in asdict(args).items()))  # fmt: skip
-    run = Run(args, run_dir, writer, saves=args.save_model or checkpoint is not None, start_step=global_step,
+    table = "\n".join(f"|{name}|{value}|" for name, value in asdict(args).items())
+    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+    run = Run(args, agent, normalizer, eval_env, algorithm_state, run_dir, writer,
+              saves=args.save_model or checkpoint is not None, start_step=global_step,
               earlier_seconds=checkpoint.get("wall_seconds", 0.0) if checkpoint else 0.0)  # fmt: skip
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, run.handle_signal)
@@ -891,13 +938,13 @@ def start_run(args, agent, normalizer) -> tuple[Run, int, int, dict | None]:
     return run, start_iteration, global_step, checkpoint["algorithm_state"] if checkpoint else None
 
 
-def save_checkpoint(run: Run, agent, normalizer, algorithm_state: dict, iteration: int, global_step: int) -> str:
+def save_checkpoint(run: Run, iteration: int, global_step: int) -> str:
     """Write to a temporary file and rename it over the old one: a crash or a full disk
     mid-write never leaves a truncated checkpoint, and the previous one stays."""
     path = os.path.join(run.dir, "checkpoint.pt")
     state = {"algorithm": ALGORITHM, "args": asdict(run.args), "iteration": iteration, "global_step": global_step,
-             "wall_seconds": run.earlier_seconds + time.time() - run.start_time,
-             "agent": agent.state_dict(), "normalizer": normalizer.state_dict(), "algorithm_state": algorithm_state,
+             "wall_seconds": run.earlier_seconds + time.time() - run.start_time, "agent": run.agent.state_dict(),
+             "normalizer": run.normalizer.state_dict(), "algorithm_state": run.algorithm_state(),
              "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state()}}  # fmt: skip
     try:
         torch.save(state, f"{path}.tmp")
@@ -909,24 +956,23 @@ def save_checkpoint(run: Run, agent, normalizer, algorithm_state: dict, iteratio
     return path
 
 
-def end_iteration(run: Run, agent, normalizer, eval_env, batch: Batch, episodes, scalars: dict, iteration: int,
-                  num_iterations: int, global_step: int, algorithm_state: dict) -> None:  # fmt: skip
+def end_iteration(run: Run, batch: Batch, episodes: list, scalars: dict, iteration: int, global_step: int) -> None:
     """Log the algorithm's scalars, the head diagnostics and the episodes; evaluate every
     --eval-every iterations; print the progress line; checkpoint, or stop after a signal."""
-    args, writer = run.args, run.writer
-    if args.eval_every > 0 and iteration % args.eval_every == 0 and iteration < num_iterations:
+    args, writer, agent = run.args, run.writer, run.agent
+    if args.eval_every > 0 and iteration % args.eval_every == 0 and iteration < run.num_iterations:
         eval_start = time.time()
-        run.last_eval = float(np.mean(evaluate(agent, normalizer, eval_env, args.eval_episodes, args.seed)))
-        run.eval_seconds += time.time() - eval_start
+        returns = evaluate(agent, run.normalizer, run.eval_env, args.eval_episodes, args.seed)
+        run.last_eval, run.eval_seconds = float(np.mean(returns)), run.eval_seconds + time.time() - eval_start
         writer.add_scalar("eval/episodic_return", run.last_eval, global_step)
     elapsed = time.time() - run.start_time
     steps_per_second = (global_step - run.start_step) / (elapsed - run.eval_seconds)
     with torch.no_grad():
-        scalars |= {
-            f"head/{name}": value for name, value in agent.head.diagnostics(agent.actor_torso(batch.obs)).items()
-        }
+        diagnostics = agent.head.diagnostics(agent.actor_torso(batch.obs))
+    scalars |= {f"head/{name}": value for name, value in diagnostics.items()}
     return_variance = batch.returns.var().item()  # 0 when every return is equal: nothing to explain
-    scalars["losses/explained_variance"] = 1 - (batch.returns - batch.values).var().item() / return_variance if return_variance > 0 else float("nan")  # fmt: skip
+    unexplained = (batch.returns - batch.values).var().item()
+    scalars["losses/explained_variance"] = 1 - unexplained / return_variance if return_variance > 0 else float("nan")
     for name, value in (scalars | {"charts/SPS": steps_per_second}).items():
         writer.add_scalar(name, value, global_step)
     for episode_return, episode_length in episodes:
@@ -934,13 +980,14 @@ def end_iteration(run: Run, agent, normalizer, eval_env, batch: Batch, episodes,
         writer.add_scalar("charts/episodic_length", episode_length, global_step)
         run.recent_returns.append(episode_return)
     # the ETA counts evaluations too: the wall time per iteration so far, times those left
-    eta = elapsed / (global_step - run.start_step) * (args.num_envs * args.num_steps) * (num_iterations - iteration)
+    steps_left = (args.num_envs * args.num_steps) * (run.num_iterations - iteration)
+    eta = elapsed / (global_step - run.start_step) * steps_left
     recent = f"{np.mean(run.recent_returns):9.1f}" if run.recent_returns else "        -"
     last_eval = f"{run.last_eval:9.1f}" if run.last_eval is not None else "        -"
-    print(f"iter {iteration:5d}/{num_iterations} | step {global_step:9d} | return {recent} | eval {last_eval} | "
+    print(f"iter {iteration:5d}/{run.num_iterations} | step {global_step:9d} | return {recent} | eval {last_eval} | "
           f"{steps_per_second:6.0f} steps/s | ETA {duration(eta)}", flush=True)  # fmt: skip
     if run.stop_signal is not None or (run.saves and iteration % args.save_every == 0):
-        path = save_checkpoint(run, agent, normalizer, algorithm_state, iteration, global_step)
+        path = save_checkpoint(run, iteration, global_step)
     if run.stop_signal is not None:  # the same command line, with --resume pointing at the new checkpoint
         argv = sys.argv[:]
         if "--resume" in argv:
@@ -954,17 +1001,17 @@ def duration(seconds: float) -> str:
     return f"{int(seconds // 86400)}d {time.strftime('%H:%M:%S', time.gmtime(seconds))}"
 
 
-def finish_run(run: Run, agent, normalizer, eval_env, envs, global_step: int, algorithm_state: dict) -> dict:
+def finish_run(run: Run, envs, global_step: int) -> dict:
     """The final deterministic evaluation, the last checkpoint, an optional video, summary.json."""
-    args = run.args
-    eval_start, returns = time.time(), evaluate(agent, normalizer, eval_env, args.final_eval_episodes, args.seed)
+    args, agent = run.args, run.agent
+    eval_start = time.time()
+    returns = evaluate(agent, run.normalizer, run.eval_env, args.final_eval_episodes, args.seed)
     run.eval_seconds += time.time() - eval_start
     run.writer.add_scalar("eval/episodic_return", float(np.mean(returns)), global_step)
     if run.saves:
-        iteration = args.total_timesteps // (args.num_envs * args.num_steps)
-        save_checkpoint(run, agent, normalizer, algorithm_state, iteration, global_step)
+        save_checkpoint(run, run.num_iterations, global_step)
     if args.capture_video:
-        record_video(agent, normalizer, args, run.dir)
+        record_video(agent, run.normalizer, args, run.dir)
     seconds = time.time() - run.start_time  # since the start or the resume
     summary = {"args": asdict(args), "algorithm": ALGORITHM, "device": str(next(agent.parameters()).device),
                "global_step": global_step, "final_eval_mean": float(np.mean(returns)),
@@ -975,7 +1022,7 @@ def finish_run(run: Run, agent, normalizer, eval_env, envs, global_step: int, al
         json.dump(summary, file, indent=2)
     print(f"final deterministic evaluation: {summary['final_eval_mean']:.1f} +- {summary['final_eval_std']:.1f} over "
           f"{len(returns)} episodes; {summary['steps_per_second']:.0f} steps/s; run folder {run.dir}")  # fmt: skip
-    for closable in (run.writer, envs, eval_env):
+    for closable in (run.writer, envs, run.eval_env):
         closable.close()
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
@@ -984,6 +1031,8 @@ def finish_run(run: Run, agent, normalizer, eval_env, envs, global_step: int, al
 
 def evaluate_checkpoint(args) -> None:
     """--eval-checkpoint: rebuild the agent with the checkpoint's own settings and evaluate it."""
+    if args.resume:
+        raise UsageError("--resume and --eval-checkpoint exclude each other: give one (evaluate, or continue training)")
     checkpoint = load_checkpoint(args.eval_checkpoint)
     try:
         saved = Args(**checkpoint["args"])
@@ -1006,19 +1055,19 @@ def main(train) -> None:
         if args.eval_checkpoint:
             evaluate_checkpoint(args)
         else:
-            train(args)
+            train(resumed_settings(args, sys.argv[1:]) if args.resume else args)
     except UsageError as error:
         print(f"error: {error}", file=sys.stderr)
         sys.exit(2)
     except RunError as error:
         print(f"error: {error}; stopped, any earlier checkpoint is kept", file=sys.stderr)
         sys.exit(1)
-    except KeyboardInterrupt:
-        print("stopped without saving", file=sys.stderr)
+    except KeyboardInterrupt as stop:
+        print(str(stop) or "stopped without saving", file=sys.stderr)
         sys.exit(130)
 
 
-# ============================== end of run helpers ====================================
+# ============================== end of plumbing =======================================
 
 
 if __name__ == "__main__":

@@ -6,8 +6,8 @@ a constant reward r(a) = R, a freshly initialized network) the estimator g = r(a
 a lower variance for the unimodal (Poisson) head, with one output unit per dimension, than for the ordinal
 head, with K, and that larger K hurts the ordinal head. This script measures that: for every head and K it
 enumerates the K actions and computes tr Var g exactly (no sampling, no p(j) ~ 1/K approximation) over many
-seeded initializations of the training scripts' own networks (the policy-heads block below is a verbatim
-copy), with a Monte-Carlo check. Beyond the paper: a non-constant reward with a baseline and its
+seeded initializations of the training scripts' own networks (the heads imported from ppo_unimodal.py),
+with a Monte-Carlo check. Beyond the paper: a non-constant reward with a baseline and its
 signal-to-noise ratio |E g|^2 / tr Var g, the same after training on the bandit, and the gaussian head over a
 range of sigma. It prints Markdown tables and writes every figure to results.csv and results.json, and a
 plot to variance_bandit.png (if matplotlib is installed).
@@ -30,7 +30,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
-from torch.distributions import Beta, Categorical, Distribution, Independent, Normal
+
+# the heads that the training scripts train, from ppo_unimodal.py beside this file (from any working directory)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from ppo_unimodal import UsageError, layer_init, make_head  # noqa: E402
 
 HeadLabel = Literal["gibbs", "ordinal", "unimodal-poisson", "unimodal-paper", "unimodal-released"]
 
@@ -78,14 +81,20 @@ class Args:
 
     def __post_init__(self) -> None:  # bad input: main prints the one-line message and exits with status 2
         taus = [tau for tau in (self.unimodal_tau, self.gibbs_tau) if tau is not None]
+        numbers = {name: value for name, value in vars(self).items() if isinstance(value, float)}
+        not_finite = [
+            f"--{name.replace('_', '-')} {value}" for name, value in numbers.items() if not math.isfinite(value)
+        ]
         problems = [
+            (bool(not_finite), f"every number must be finite (got {', '.join(not_finite)})"),
+            (not self.heads, "--heads needs at least one head"),
             (min(self.num_bins, default=0) < 2, f"--num-bins needs values of at least 2 (got {self.num_bins})"),
             (self.num_inits < 2, f"--num-inits must be at least 2 for a spread (got {self.num_inits})"),
             (not 0 <= self.mc_inits <= self.num_inits, f"--mc-inits must be in [0, --num-inits] (got {self.mc_inits})"),
             (not 1 <= 2 * self.gaussian_mc_batch_size <= self.mc_samples, "--mc-samples must hold 2 gaussian batches"),
             (min(self.train_steps, default=1) < 1, f"--train-steps must be positive (got {self.train_steps})"),
             (not self.learning_rate > 0, f"--learning-rate must be positive (got {self.learning_rate})"),
-            (not all(sigma > 0 for sigma in self.sigmas), f"--sigmas must be positive (got {self.sigmas})"),
+            (not all(0 < sigma < math.inf for sigma in self.sigmas), f"--sigmas must be positive (got {self.sigmas})"),
             (self.quadrature_points < 3, f"--quadrature-points must be at least 3 (got {self.quadrature_points})"),
             (min(self.obs_dim, self.hidden_size) < 1, "--obs-dim and --hidden-size must be positive"),
             (not all(tau > 0 for tau in taus), f"--unimodal-tau and --gibbs-tau must be positive (got {taus})"),
@@ -95,330 +104,6 @@ class Args:
 
 
 QUICK = dict(num_inits=8, num_bins=(3, 11, 51), train_steps=(30,), sigmas=(1.0, 0.1, 0.01), mc_inits=1, mc_samples=4000)
-
-
-# ======================================================================================
-# Policy heads. This block (down to the "end of policy heads" line) is copied verbatim
-# into every script of the project; tests/test_copies.py keeps the copies identical.
-# Every head turns torso features into a torch Distribution over its own sample space
-# (Gaussian/Beta variates or bin indices) and maps samples to actions in [-1, 1]^D.
-# ======================================================================================
-
-DEFAULT_TAU = {"unimodal": 2.5, "gibbs": 1.5}  # the paper's settings
-
-
-class UsageError(Exception):
-    """Bad input from the user: printed as one line, the script exits with status 2."""
-
-
-def check_positive(args, *names: str) -> None:
-    for name in names:
-        if not getattr(args, name) > 0:  # "not > 0" also rejects NaN
-            raise UsageError(f"--{name.replace('_', '-')} must be positive (got {getattr(args, name)})")
-
-
-def resolved_tau(args) -> float | None:
-    """The temperature the head uses (the start value of a learned one): --tau, or the paper's
-    default for the head; a learned tau whose default is not inside its bounds starts midway."""
-    if args.policy not in DEFAULT_TAU:
-        return None
-    if args.tau is not None:
-        return args.tau
-    tau = DEFAULT_TAU[args.policy]
-    if args.learn_tau and not args.tau_min < tau < args.tau_max:
-        return (args.tau_min + args.tau_max) / 2  # gibbs' 1.5 sits on the paper's lower bound
-    return tau
-
-
-def check_policy_args(args) -> None:
-    """Reject head settings that have no meaning, with a message that says why."""
-    if args.policy in ("gibbs", "ordinal", "unimodal") and args.num_bins < 2:
-        raise UsageError(f"--num-bins must be at least 2 (got {args.num_bins})")
-    for name in ("tau", "learn_tau"):
-        if getattr(args, name) not in (None, False) and args.policy not in DEFAULT_TAU:
-            raise UsageError(
-                f"--{name.replace('_', '-')} applies to the gibbs and unimodal heads, not to {args.policy}"
-            )
-    tau = resolved_tau(args)
-    if tau is not None and not tau > 0:
-        raise UsageError(f"--tau must be positive (got {tau})")
-    if args.learn_tau:
-        check_positive(args, "tau_min")
-        if not args.tau_min < args.tau_max:
-            raise UsageError(f"--tau-min ({args.tau_min}) must be below --tau-max ({args.tau_max})")
-        if not args.tau_min < tau < args.tau_max:
-            raise UsageError(f"a learned temperature starts at --tau = {tau}, which must lie strictly between "
-                             f"--tau-min {args.tau_min} and --tau-max {args.tau_max}")  # fmt: skip
-
-
-def layer_init(layer: nn.Linear, std: float = math.sqrt(2), bias: float = 0.0) -> nn.Linear:
-    """Orthogonal weights and a constant bias, the usual initialization of on-policy baselines."""
-    nn.init.orthogonal_(layer.weight, std)
-    nn.init.constant_(layer.bias, bias)
-    return layer
-
-
-class ClampedBeta(Beta):
-    """Beta whose samples stay in [eps, 1 - eps]: float32 sampling can return exactly 0 or 1,
-    whose log-density is -inf. The clamped value is what gets stored and trained on."""
-
-    eps = 1e-6
-
-    def sample(self, sample_shape=()):
-        return super().sample(sample_shape).clamp(self.eps, 1.0 - self.eps)
-
-
-class GaussianHead(nn.Module):
-    """Diagonal Gaussian: the mean from the torso, a state-independent log-std (init 0).
-    The raw sample is stored and trained on; only the environment sees it clipped.
-    gaussian-tanh puts tanh on the mean only (no squashing of samples, no Jacobian)."""
-
-    def __init__(self, hidden: int, action_dim: int, tanh_mean: bool):
-        super().__init__()
-        self.mean = layer_init(nn.Linear(hidden, action_dim), std=0.01)
-        self.log_std = nn.Parameter(torch.zeros(action_dim))
-        self.tanh_mean = tanh_mean
-
-    def forward(self, features: torch.Tensor) -> Distribution:
-        mean = self.mean(features)
-        if self.tanh_mean:
-            mean = torch.tanh(mean)
-        std = self.log_std.exp().expand_as(mean)
-        return Independent(Normal(mean, std, validate_args=False), 1, validate_args=False)
-
-    def to_unit_action(self, sample: torch.Tensor) -> torch.Tensor:
-        return sample.clamp(-1.0, 1.0)
-
-    def deterministic(self, dist: Distribution) -> torch.Tensor:
-        return dist.base_dist.loc
-
-    def diagnostics(self, features: torch.Tensor) -> dict[str, float]:
-        return {"std": self.log_std.exp().mean().item()}
-
-
-class BetaHead(nn.Module):
-    """Beta(alpha, beta) on [0, 1] per dimension, action = 2x - 1 (Chou et al. 2017).
-    alpha, beta = 1 + softplus(.) keeps the density bounded and unimodal."""
-
-    def __init__(self, hidden: int, action_dim: int):
-        super().__init__()
-        self.concentrations = layer_init(nn.Linear(hidden, 2 * action_dim), std=0.01)
-
-    def forward(self, features: torch.Tensor) -> Distribution:
-        alpha, beta = (1.0 + F.softplus(self.concentrations(features))).chunk(2, dim=-1)
-        return Independent(ClampedBeta(alpha, beta, validate_args=False), 1, validate_args=False)
-
-    def to_unit_action(self, sample: torch.Tensor) -> torch.Tensor:
-        return 2.0 * sample - 1.0
-
-    def deterministic(self, dist: Distribution) -> torch.Tensor:
-        return dist.base_dist.mean
-
-    def diagnostics(self, features: torch.Tensor) -> dict[str, float]:
-        base = self(features).base_dist
-        return {"concentration": (base.concentration1 + base.concentration0).mean().item()}
-
-
-class Temperature(nn.Module):
-    """Softmax temperature, one per action dimension: fixed, or learned as
-    tau = tau_min + (tau_max - tau_min) * sigmoid(rho). The smooth map passes a gradient
-    everywhere; a hard clamp would pass none at the bound."""
-
-    def __init__(self, action_dim: int, tau: float, learn: bool, tau_min: float, tau_max: float):
-        super().__init__()
-        self.learn, self.tau_min, self.tau_max = learn, tau_min, tau_max
-        if learn:
-            fraction = (tau - tau_min) / (tau_max - tau_min)
-            self.rho = nn.Parameter(torch.full((action_dim,), math.log(fraction / (1.0 - fraction))))
-        else:
-            self.register_buffer("fixed", torch.full((action_dim,), float(tau)))
-
-    def forward(self) -> torch.Tensor:
-        if self.learn:
-            return self.tau_min + (self.tau_max - self.tau_min) * torch.sigmoid(self.rho)
-        return self.fixed
-
-
-def ordinal_logits(log_s: torch.Tensor, log_not_s: torch.Tensor) -> torch.Tensor:
-    """L_k = sum_{j<=k} log s_j + sum_{j>k} log(1 - s_j) along the last axis (Tang & Agrawal 2020)."""
-    cumulative_not = log_not_s.cumsum(-1)
-    return log_s.cumsum(-1) + (cumulative_not[..., -1:] - cumulative_not)
-
-
-def released_logits(log_s: torch.Tensor, log_not_s: torch.Tensor) -> torch.Tensor:
-    """logit_j = (K - j) log s_j + j log(1 - s_j), j = 0..K-1: the released TensorFlow code of
-    Tang & Agrawal (and of the seed paper, a fork of it) sums its mask m[i, j] = [i + j <= K - 1]
-    over the other axis than ordinal_logits' formula needs, so no bin is coupled to another."""
-    bin_index = torch.arange(log_s.shape[-1], dtype=log_s.dtype, device=log_s.device)
-    return (log_s.shape[-1] - bin_index) * log_s + bin_index * log_not_s
-
-
-def log_one_minus_softmax(z: torch.Tensor) -> torch.Tensor:
-    """log(1 - softmax(z)) exactly: logsumexp of the other logits minus logsumexp of all.
-    (log1p(-p) on a rounded p loses everything once p is within float eps of 1.)"""
-    num_bins = z.shape[-1]
-    diagonal = torch.eye(num_bins, dtype=torch.bool, device=z.device)
-    others = z.unsqueeze(-2).masked_fill(diagonal, float("-inf"))  # row k: every logit but z_k
-    return others.logsumexp(-1) - z.logsumexp(-1, keepdim=True)
-
-
-class GumbelCategorical(Categorical):
-    """Categorical sampled by the Gumbel-max trick: argmax_j (logit_j - log E_j) with E_j ~ Exp(1)
-    i.i.d. is exactly a draw from softmax(logits) (-log E is Gumbel), in half the time of
-    torch.multinomial for a rollout step's few bins."""
-
-    def sample(self, sample_shape=()):
-        shape = self._extended_shape(sample_shape) + (self._num_events,)
-        noise = torch.empty(shape, dtype=self.logits.dtype, device=self.logits.device)
-        return (self.logits - noise.exponential_().log()).argmax(-1)
-
-
-class DiscreteHead(nn.Module):
-    """Factorized categorical over K bins per dimension; bin j stands for -1 + 2j / (K - 1).
-    Subclasses define logits(features) of shape (batch, action_dim, K)."""
-
-    def __init__(self, action_dim: int, num_bins: int):
-        super().__init__()
-        self.action_dim, self.num_bins = action_dim, num_bins
-        self.register_buffer("bin_values", torch.linspace(-1.0, 1.0, num_bins))
-
-    def forward(self, features: torch.Tensor) -> Distribution:
-        bins = GumbelCategorical(logits=self.logits(features), validate_args=False)
-        return Independent(bins, 1, validate_args=False)
-
-    def to_unit_action(self, sample: torch.Tensor) -> torch.Tensor:
-        return self.bin_values[sample.long()]
-
-    def deterministic(self, dist: Distribution) -> torch.Tensor:
-        return dist.base_dist.probs.argmax(-1)
-
-    def diagnostics(self, features: torch.Tensor) -> dict[str, float]:
-        modal_mass, mode = self(features).base_dist.probs.max(-1)
-        mode_at_end = ((mode == 0) | (mode == self.num_bins - 1)).float().mean(0)
-        stats = {
-            "modal_mass": modal_mass.mean().item(),
-            "end_bin_mode_share": mode_at_end.mean().item(),
-            "end_bin_mode_share_max": mode_at_end.max().item(),
-        }
-        if hasattr(self, "temperature"):
-            stats["tau"] = self.temperature().mean().item()
-        return stats
-
-
-class GibbsHead(DiscreteHead):
-    """Plain softmax over K logits per dimension, divided by a temperature."""
-
-    def __init__(self, hidden: int, action_dim: int, num_bins: int, temperature: Temperature):
-        super().__init__(action_dim, num_bins)
-        self.scores = layer_init(nn.Linear(hidden, action_dim * num_bins), std=0.01)
-        self.temperature = temperature
-
-    def logits(self, features: torch.Tensor) -> torch.Tensor:
-        scores = self.scores(features).unflatten(-1, (self.action_dim, self.num_bins))
-        return scores / self.temperature().unsqueeze(-1)
-
-
-class OrdinalHead(DiscreteHead):
-    """Ordinal parameterization (Tang & Agrawal 2020): s_j = sigmoid(l_j).
-    formula:  the paper's logits L_k as in ordinal_logits. Since L_k - L_0 = l_1 + ... + l_k,
-              it is a softmax over a cumulative sum of the network outputs (l_0 has no effect).
-    released: what their released code computes instead, released_logits: each bin's logit
-              depends on its own s_j only. Equal scores give logits linear in j, so the mass
-              goes to bin 0 when s > 1/2 (the formula sends it to bin K - 1)."""
-
-    def __init__(self, hidden: int, action_dim: int, num_bins: int, variant: str):
-        super().__init__(action_dim, num_bins)
-        self.scores = layer_init(nn.Linear(hidden, action_dim * num_bins), std=0.01)
-        self.transform = ordinal_logits if variant == "formula" else released_logits
-
-    def logits(self, features: torch.Tensor) -> torch.Tensor:
-        scores = self.scores(features).unflatten(-1, (self.action_dim, self.num_bins))
-        return self.transform(F.logsigmoid(scores), F.logsigmoid(-scores))
-
-
-class UnimodalHead(DiscreteHead):
-    """The seed paper's head: ONE output per dimension, the Poisson rate f = softplus(x) > 0.
-    h_j = j log f - f - log j!  (log Poisson pmf, the paper's eq. 2 with lambda = f(s)).
-    poisson:  p = softmax(+h / tau). The paper prints exp(-h / tau) (its eq. 4); with h the
-              log-pmf that sign puts the MINIMUM near f. With the plus sign, h / tau is concave
-              in j (second difference log(j / (j + 1)) < 0), so p is unimodal for every f, tau
-              and K, with its mode at clip(floor(f), 0, K - 1) whatever tau.
-    paper:    the printed extra ordinal step (eq. 5) on top of p: softmax of
-              sum_{j<=l} log p_j + sum_{j>l} log(1 - p_j). Its successive differences are
-              logit(p_l), positive only where p_l > 1/2, so the mode sits at bin 0.
-    released: the per-bin transform of the paper's released code on p (released_logits),
-              with counts j = 1..K in the pmf and rate bias 0."""
-
-    def __init__(self, hidden: int, action_dim: int, num_bins: int, temperature: Temperature, variant: str):
-        super().__init__(action_dim, num_bins)
-        self.variant, self.temperature = variant, temperature
-        first_count = 1 if variant == "released" else 0
-        counts = torch.arange(first_count, first_count + num_bins, dtype=torch.float32)
-        self.register_buffer("counts", counts)
-        self.register_buffer("log_factorial", torch.lgamma(counts + 1.0))  # lgamma: j! overflows float32 at 35
-        # softplus(0) = 0.69 would put the initial mode at bin 0 (action -1) for every K:
-        # start at f0 = (K - 1) / 2 + 0.5 instead, whose floor is the centre bin.
-        initial_rate = (num_bins - 1) / 2 + 0.5
-        bias = 0.0 if variant == "released" else math.log(math.expm1(initial_rate))
-        self.rate = layer_init(nn.Linear(hidden, action_dim), std=0.01, bias=bias)
-
-    def poisson_rate(self, features: torch.Tensor) -> torch.Tensor:
-        # + 1e-6: softplus underflows to 0 in float32 for very negative inputs (log 0 = -inf)
-        return F.softplus(self.rate(features)) + 1e-6
-
-    def logits(self, features: torch.Tensor) -> torch.Tensor:
-        rate = self.poisson_rate(features).unsqueeze(-1)
-        log_pmf = self.counts * rate.log() - rate - self.log_factorial
-        z = log_pmf / self.temperature().unsqueeze(-1)
-        if self.variant == "poisson":
-            return z
-        log_p, log_not_p = z.log_softmax(-1), log_one_minus_softmax(z)
-        return (ordinal_logits if self.variant == "paper" else released_logits)(log_p, log_not_p)
-
-    def diagnostics(self, features: torch.Tensor) -> dict[str, float]:
-        return super().diagnostics(features) | {"poisson_rate": self.poisson_rate(features).mean().item()}
-
-
-def make_head(args, hidden: int, action_dim: int) -> nn.Module:
-    if args.policy in ("gaussian", "gaussian-tanh"):
-        return GaussianHead(hidden, action_dim, tanh_mean=args.policy == "gaussian-tanh")
-    if args.policy == "beta":
-        return BetaHead(hidden, action_dim)
-    if args.policy == "ordinal":
-        return OrdinalHead(hidden, action_dim, args.num_bins, args.ordinal_variant)
-    temperature = Temperature(action_dim, resolved_tau(args), args.learn_tau, args.tau_min, args.tau_max)
-    if args.policy == "gibbs":
-        return GibbsHead(hidden, action_dim, args.num_bins, temperature)
-    return UnimodalHead(hidden, action_dim, args.num_bins, temperature, args.unimodal_variant)
-
-
-class Agent(nn.Module):
-    """Separate policy and value MLPs (two tanh hidden layers each), the policy ending in a head."""
-
-    def __init__(self, obs_dim: int, action_dim: int, args):
-        super().__init__()
-        hidden, value_hidden = args.hidden_size, args.value_hidden_size
-        self.actor_torso = nn.Sequential(
-            layer_init(nn.Linear(obs_dim, hidden)), nn.Tanh(), layer_init(nn.Linear(hidden, hidden)), nn.Tanh()
-        )
-        self.head = make_head(args, hidden, action_dim)
-        self.critic = nn.Sequential(
-            layer_init(nn.Linear(obs_dim, value_hidden)), nn.Tanh(), layer_init(nn.Linear(value_hidden, value_hidden)),
-            nn.Tanh(), layer_init(nn.Linear(value_hidden, 1), std=1.0),
-        )  # fmt: skip
-
-    def distribution(self, obs: torch.Tensor) -> Distribution:
-        return self.head(self.actor_torso(obs))
-
-    def deterministic_action(self, obs: torch.Tensor) -> torch.Tensor:
-        """The evaluation action in [-1, 1]^D: mean (gaussian, beta) or modal bin (discrete)."""
-        return self.head.to_unit_action(self.head.deterministic(self.distribution(obs)))
-
-    def value(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.critic(obs).squeeze(-1)
-
-
-# ============================== end of policy heads ===================================
 
 
 PARAMETER_GROUPS = ("output", "torso")  # the head's Linear (and log-std), and the torso
@@ -659,7 +344,12 @@ def run(args: Args) -> dict:
     """The whole study: measure, print the tables, write the files; returns the JSON content."""
     args = dataclasses.replace(args, **QUICK) if args.quick else args
     torch.set_num_threads(1)  # fastest for these small networks
-    os.makedirs(args.output_dir, exist_ok=True)
+    try:  # before anything is measured: a folder that cannot be written fails now, in one line
+        os.makedirs(args.output_dir, exist_ok=True)
+        if not os.access(args.output_dir, os.W_OK):
+            raise PermissionError(13, "Permission denied")
+    except OSError as error:
+        raise UsageError(f"cannot write to --output-dir {args.output_dir!r}: {error.strerror}") from None
     state = torch.randn(1, args.obs_dim, generator=torch.Generator().manual_seed(args.seed), dtype=torch.float64)
     start, records, checks, stats = time.time(), [], [], {}  # stats: {(setting, head, K, sigma): {quantity: record}}
     cases = [(h, k, None) for h in args.heads for k in args.num_bins] + [("gaussian", None, s) for s in args.sigmas]

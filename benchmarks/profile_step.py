@@ -1,6 +1,6 @@
 """Where a PPO iteration's time goes: the per-step cost of acting in the rollout, the batched
-log-probability and value pass after it, and the cost of one PPO minibatch step (eager, and
-with --compile compiled too), for the gaussian and the unimodal heads.
+log-probability and value pass after it, and the cost of one PPO minibatch step, for the
+gaussian and the unimodal heads.
 
 Figures in microseconds (best of several repeats, one torch thread); compare them with the
 MuJoCo step itself (benchmarks/speed.py's raw rate). To see an older version beside this one,
@@ -8,7 +8,6 @@ run the same command in a checkout of it (e.g. a git worktree).
 
 Usage:
     python benchmarks/profile_step.py --env-id Humanoid-v4
-    python benchmarks/profile_step.py --env-id Humanoid-v4 --compile
 """
 
 import sys
@@ -30,8 +29,6 @@ class Args:
     """environment whose observation and action sizes are used"""
     repeats: int = 2000
     """calls per rollout measurement"""
-    compile: bool = False
-    """also time the minibatch step with the loss compiled (takes 10-30 s to compile)"""
 
 
 def microseconds(function, repeats: int) -> float:
@@ -60,7 +57,7 @@ def profile(policy: str, obs_dim: int, action_dim: int, args: Args) -> None:
             "to_unit_action": microseconds(lambda: agent.head.to_unit_action(sample).numpy(), args.repeats),
         }
 
-        def batched_pass():  # what compute_gae adds for a 2048-step rollout
+        def batched_pass():  # what logprobs_values_and_gae adds for a 2048-step rollout
             agent.distribution(rollout_obs).log_prob(rollout_samples), agent.value(rollout_obs)
 
         batched = microseconds(batched_pass, 20) / 2048
@@ -78,12 +75,6 @@ def profile(policy: str, obs_dim: int, action_dim: int, args: Args) -> None:
         optimizer.step()
 
     steps = {"eager": microseconds(lambda: minibatch_step(ppo.ppo_loss), max(args.repeats // 10, 20))}
-    if args.compile:
-        compiled = ppo.compiled(ppo.ppo_loss, True)
-        start = time.perf_counter()
-        minibatch_step(compiled)
-        print(f"{policy:9s} compilation: {time.perf_counter() - start:.1f} s")
-        steps["compiled"] = microseconds(lambda: minibatch_step(compiled), max(args.repeats // 10, 20))
     rollout = " + ".join(f"{name} {value:.0f}" for name, value in parts.items())
     print(f"{policy:9s} per rollout step: {sum(parts.values()):.0f} us ({rollout}), "
           f"then {batched:.1f} us per step for the batched log-prob and value pass")  # fmt: skip

@@ -278,8 +278,8 @@ def test_resume_continues_from_the_saved_state(tmp_path, monkeypatch):
     seen = {}  # what the resumed run holds once restored, before its first update
     start_run, fisher_pass = acktr.start_run, acktr.KFAC.fisher_pass
 
-    def spied_start_run(args, agent, normalizer):
-        started = start_run(args, agent, normalizer)
+    def spied_start_run(args, agent, normalizer, *rest):
+        started = start_run(args, agent, normalizer, *rest)
         seen["agent"], seen["normalizer"] = copy.deepcopy((agent.state_dict(), normalizer.state_dict()))
         return started
 
@@ -307,7 +307,7 @@ def test_resume_continues_from_the_saved_state(tmp_path, monkeypatch):
     [
         (dict(kl_clip=0.0), "--kl-clip must be positive"),
         (dict(target_kl=-0.1), "--target-kl must be positive"),
-        (dict(value_kl_clip=float("nan")), "--value-kl-clip must be positive"),
+        (dict(value_kl_clip=float("nan")), "--value-kl-clip must be a finite number"),
         (dict(damping=-1.0), "--damping must be positive"),
         (dict(learning_rate=0.0), "--learning-rate must be positive"),
         (dict(value_learning_rate=-0.1), "--value-learning-rate must be positive"),
@@ -336,7 +336,7 @@ def test_args_match_ppo():
 
     assert set(ppo.Args.__dataclass_fields__) - set(acktr.Args.__dataclass_fields__) <= {
         "learning_rate", "anneal_lr", "num_minibatches", "update_epochs", "clip_coef", "clip_vloss",
-        "vf_coef", "max_grad_norm", "target_kl", "compile",
+        "vf_coef", "max_grad_norm", "target_kl",
     }  # fmt: skip
     assert acktr.ALGORITHM == "acktr"
 

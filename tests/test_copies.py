@@ -1,7 +1,7 @@
 """The copied blocks are identical in every script, as text and in behaviour.
 
-Each script stands alone, so the policy heads (with Agent) and the run helpers block are
-copied into each one; ppo_unimodal.py holds the reference copy, and
+Each training script stands alone, so the policy heads (with Agent), the on-policy core and
+the plumbing are copied into each one; ppo_unimodal.py holds the reference copy, and
 `python tools/sync_copies.py` updates the others after an edit there.
 """
 
@@ -11,20 +11,21 @@ from types import SimpleNamespace
 import pytest
 import torch
 
-from tools.sync_copies import COPIES, REFERENCE, block
+from tools.sync_copies import BLOCKS, COPIES, REFERENCE, block
 
 HEAD_SCRIPTS = COPIES["policy heads"]
-TRAINING_SCRIPTS = COPIES["run helpers"]
 
 
+@pytest.mark.parametrize("name", BLOCKS)
 @pytest.mark.parametrize("module", HEAD_SCRIPTS)
-def test_policy_heads_are_identical_text(module):
-    assert block(module, "policy heads") == block(REFERENCE, "policy heads")
+def test_blocks_are_identical_text(module, name):
+    assert block(module, name) == block(REFERENCE, name)
 
 
-@pytest.mark.parametrize("module", TRAINING_SCRIPTS)
-def test_run_helpers_are_identical_text(module):
-    assert block(module, "run helpers") == block(REFERENCE, "run helpers")
+def test_the_variance_study_imports_the_trained_heads():
+    """variance_bandit.py holds no copy: it studies the very heads that ppo_unimodal.py trains."""
+    variance_bandit, reference = importlib.import_module("variance_bandit"), importlib.import_module(REFERENCE)
+    assert variance_bandit.make_head is reference.make_head and variance_bandit.layer_init is reference.layer_init
 
 
 CONFIGS = [(policy, "poisson", False) for policy in ("gaussian", "gaussian-tanh", "beta", "gibbs", "ordinal")]

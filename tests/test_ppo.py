@@ -1,6 +1,8 @@
-"""ppo_unimodal.py end to end on tiny budgets, and the run helpers it shares with TRPO and ACKTR:
+"""ppo_unimodal.py end to end on tiny budgets, and the core and plumbing it shares with TRPO and ACKTR:
 logs, resume, signals, checkpoints, one-line errors, the non-finite guard; then learning (slow)."""
 
+import json
+import re
 import shutil
 import signal
 import subprocess
@@ -84,10 +86,10 @@ def test_resume_continues_from_the_saved_state(tmp_path, monkeypatch):
         seen.setdefault("obs_count", normalizer.obs_stats.count)
         return collect_rollout(agent, envs, normalizer, obs, num_steps, gamma)
 
-    def first_end(run, agent, normalizer, eval_env, batch, episodes, scalars, iteration, *rest):
+    def first_end(run, batch, episodes, scalars, iteration, global_step):
         seen.setdefault("iteration", iteration)
-        seen.setdefault("adam_steps", float(rest[-1]["optimizer"]["state"][0]["step"]))
-        return end_iteration(run, agent, normalizer, eval_env, batch, episodes, scalars, iteration, *rest)
+        seen.setdefault("adam_steps", float(run.algorithm_state()["optimizer"]["state"][0]["step"]))
+        return end_iteration(run, batch, episodes, scalars, iteration, global_step)
 
     collect_rollout, end_iteration = ppo.collect_rollout, ppo.end_iteration
     monkeypatch.setattr(ppo, "collect_rollout", first_rollout)
@@ -145,7 +147,7 @@ def test_cuda_without_a_device_says_so_and_records_the_cpu(tmp_path, capsys):
 @pytest.mark.parametrize(
     ("settings", "fragment"),
     [
-        ({"learning_rate": float("nan")}, "--learning-rate must be positive"),
+        ({"learning_rate": float("nan")}, "--learning-rate must be a finite number"),
         ({"learning_rate": 0.0}, "--learning-rate must be positive"),
         ({"save_model": True, "save_every": 0}, "--save-every must be positive"),
         ({"torch_threads": 0}, "--torch-threads must be positive"),
@@ -162,17 +164,59 @@ def test_cuda_without_a_device_says_so_and_records_the_cpu(tmp_path, capsys):
         ({"env_id": "CartPole-v1"}, "the heads need a bounded Box"),
         ({"output_dir": "/proc/no-such-folder"}, "cannot create the run folder"),
         ({"resume": "/no/such/checkpoint.pt"}, "cannot read checkpoint"),
+        ({"seed": -1}, "--seed must lie in [0, 2**32) (got -1)"),
+        ({"gamma": 1.5}, "--gamma must lie in [0, 1] (got 1.5)"),
+        ({"gamma": -0.1}, "--gamma must lie in [0, 1] (got -0.1)"),
+        ({"gae_lambda": 2.0}, "--gae-lambda must lie in [0, 1] (got 2.0)"),
+        ({"vf_coef": -1.0}, "--vf-coef must not be negative (got -1.0)"),
+        ({"target_kl": 0.0}, "--target-kl must be positive"),
+        ({"tau": float("inf")}, "--tau must be a finite number (got inf)"),
+        ({"gamma": float("nan")}, "--gamma must be a finite number (got nan)"),
+        ({"ent_coef": float("nan")}, "--ent-coef must be a finite number (got nan)"),
     ],
 )
 def test_bad_input_is_a_usage_error(tmp_path, settings, fragment):
     args = ppo.Args(**(TINY | dict(output_dir=str(tmp_path)) | settings))
-    with pytest.raises(ppo.UsageError, match=fragment):
+    with pytest.raises(ppo.UsageError, match=re.escape(fragment)):
         ppo.train(args)
+    if "resume" not in settings and "output_dir" not in settings:
+        assert not any(tmp_path.iterdir())  # refused before anything started: no run folder
 
 
 def test_the_command_line_prints_one_line_and_exits_2(tmp_path):
     result = run_script("ppo_unimodal.py", "--learning-rate", "nan", "--output-dir", str(tmp_path), check=False)
-    assert_one_line_error(result, "--learning-rate must be positive (got nan)")
+    assert_one_line_error(result, "--learning-rate must be a finite number (got nan)")
+
+
+def test_a_resumed_run_keeps_its_settings_and_takes_only_budget_logging_and_saving(tmp_path):
+    """--resume with a flag or two: every other setting is the checkpoint's, not the default."""
+    train_in_process(ppo, tmp_path, save_model=True, **TINY)  # num_minibatches 4, update_epochs 2, 128 steps
+    checkpoint = str(tmp_path / "run" / "checkpoint.pt")
+    result = run_script("ppo_unimodal.py", "--resume", checkpoint, "--num-minibatches", "8", check=False)
+    assert_one_line_error(result, "continues with its own settings; it was saved with --num-minibatches 4 (given 8)")
+    result = run_script("ppo_unimodal.py", "--resume", checkpoint, "--no-anneal-lr", check=False)
+    assert_one_line_error(result, "--anneal-lr True (given False)")
+    run_script("ppo_unimodal.py", "--resume", checkpoint, "--total-timesteps", "256", "--eval-every", "1")
+    resumed = json.loads((tmp_path / "run" / "summary.json").read_text())["args"]
+    assert resumed["num_minibatches"] == 4 and resumed["update_epochs"] == 2 and resumed["num_steps"] == 64
+    assert resumed["total_timesteps"] == 256 and resumed["eval_every"] == 1 and resumed["save_model"]
+    result = run_script("ppo_unimodal.py", "--resume", checkpoint, check=False)  # its own budget: already done
+    assert_one_line_error(result, "--total-timesteps 256 is not beyond the checkpoint's step 256")
+
+
+def test_resume_and_eval_checkpoint_together_is_one_line(tmp_path):
+    result = run_script("ppo_unimodal.py", "--resume", "a.pt", "--eval-checkpoint", "b.pt", check=False)
+    assert_one_line_error(result, "--resume and --eval-checkpoint exclude each other")
+
+
+def test_a_second_ctrl_c_says_where_the_last_checkpoint_is(tmp_path):
+    run = ppo.Run(None, None, None, None, None, str(tmp_path), None, False, 0)
+    run.handle_signal(signal.SIGINT, None)
+    with pytest.raises(KeyboardInterrupt, match="this run wrote no checkpoint"):
+        run.handle_signal(signal.SIGINT, None)
+    (tmp_path / "checkpoint.pt").write_bytes(b"")
+    with pytest.raises(KeyboardInterrupt, match=re.escape(f"continue with --resume {tmp_path / 'checkpoint.pt'}")):
+        run.handle_signal(signal.SIGINT, None)
 
 
 def test_checkpoints_that_cannot_continue_are_refused(tmp_path):
@@ -209,6 +253,9 @@ def test_a_failed_save_keeps_the_previous_checkpoint(tmp_path, monkeypatch):
 def test_non_finite_loss_stops_with_status_1_and_keeps_the_checkpoint(tmp_path):
     train_in_process(ppo, tmp_path, save_model=True, **TINY)
     checkpoint = tmp_path / "run" / "checkpoint.pt"
+    saved = torch.load(checkpoint, weights_only=False)
+    saved["args"]["learning_rate"] = 1e30  # a resumed run keeps its settings: this one diverges
+    torch.save(saved, checkpoint)
     shutil.copy(checkpoint, tmp_path / "before.pt")
     result = run_script("ppo_unimodal.py", "--env-id", "Hopper-v4", "--num-steps", "64", "--num-minibatches", "4",
                         "--total-timesteps", "384", "--learning-rate", "1e30", "--save-every", "1",
@@ -229,32 +276,3 @@ def test_learns_inverted_pendulum(tmp_path, policy):
     summary = train_in_process(ppo, tmp_path, env_id="InvertedPendulum-v4", policy=policy, total_timesteps=50_000,
                                seed=1, eval_every=0)  # fmt: skip
     assert summary["final_eval_mean"] >= 500, summary["final_eval_returns"]
-
-
-def test_compile_falls_back_to_eager_with_one_line(tmp_path, monkeypatch, capsys):
-    def no_compiler(function):
-        def fails(*args):
-            raise RuntimeError("no C++ compiler")
-
-        return fails
-
-    monkeypatch.setattr(ppo.torch, "compile", no_compiler)
-    assert train_in_process(ppo, tmp_path, compile=True, **TINY)["global_step"] == 128
-    lines = [line for line in capsys.readouterr().out.splitlines() if "--compile" in line]
-    assert lines == ["--compile: torch.compile is not available here (RuntimeError); running eagerly"]
-
-
-@pytest.mark.learning
-def test_compiled_loss_equals_the_eager_loss():
-    """torch.compile changes how ppo_loss runs, not what it computes (a real compilation, ~10-30 s)."""
-    torch.manual_seed(0)
-    args = ppo.Args(policy="unimodal", hidden_size=16, value_hidden_size=16)
-    agent = ppo.Agent(5, 2, args)
-    obs = torch.randn(64, 5)
-    with torch.no_grad():
-        samples = agent.distribution(obs).sample().float()
-        old_logprobs = agent.distribution(obs).log_prob(samples) + 0.1 * torch.randn(64)
-    inputs = (agent, obs, samples, old_logprobs, torch.randn(64), torch.randn(64), torch.randn(64), args)
-    compiled_loss = ppo.compiled(ppo.ppo_loss, True)
-    for eager, fused in zip(ppo.ppo_loss(*inputs), compiled_loss(*inputs), strict=True):
-        torch.testing.assert_close(fused, eager, rtol=1e-5, atol=1e-6)

@@ -364,8 +364,8 @@ def test_resume_continues_from_the_checkpoint(tmp_path, monkeypatch, capsys):
     seen = {}
     start_run = trpo.start_run
 
-    def spy(args, agent, normalizer):
-        result = start_run(args, agent, normalizer)
+    def spy(args, agent, normalizer, *rest):
+        result = start_run(args, agent, normalizer, *rest)
         seen.update(agent=snapshot(agent), normalizer=copy.deepcopy(normalizer.state_dict()), start=result[1:3])
         return result
 
@@ -400,8 +400,10 @@ def check_one_line(error: pytest.ExceptionInfo) -> None:
     ("settings", "message"),
     [
         ({"max_kl": 0.0}, "--max-kl must be positive"),
-        ({"max_kl": float("nan")}, "--max-kl must be positive"),
+        ({"max_kl": float("nan")}, "--max-kl must be a finite number"),
         ({"cg_iters": 0}, "--cg-iters must be positive"),
+        ({"fvp_subsample": 0}, "--fvp-subsample must be positive"),
+        ({"gae_lambda": -1.0}, "--gae-lambda must lie in [0, 1] (got -1.0)"),
         ({"cg_damping": -0.1}, "--cg-damping must not be negative"),
         ({"line_search_shrink": 1.0}, "--line-search-shrink must lie strictly between 0 and 1"),
         ({"line_search_shrink": 0.0}, "--line-search-shrink must lie strictly between 0 and 1"),

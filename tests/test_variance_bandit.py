@@ -177,7 +177,8 @@ def test_quick_run_writes_its_outputs(tmp_path, capsys):
 @pytest.mark.parametrize(
     "change",
     [dict(num_bins=(1,)), dict(num_inits=0), dict(sigmas=(0.1, -0.2)), dict(mc_inits=3, num_inits=2),
-     dict(unimodal_tau=0.0), dict(learning_rate=-1.0), dict(train_steps=(0,)), dict(mc_samples=150)],
+     dict(unimodal_tau=0.0), dict(learning_rate=-1.0), dict(train_steps=(0,)), dict(mc_samples=150),
+     dict(reward_peak=float("nan")), dict(constant_reward=float("inf")), dict(heads=()), dict(sigmas=(float("inf"),))],
 )  # fmt: skip
 def test_bad_input_is_refused(change):
     with pytest.raises(vb.UsageError):
@@ -190,3 +191,19 @@ def test_bad_input_gives_one_line(tmp_path):
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == ["error: --num-bins needs values of at least 2 (got (1,))"]
     assert not Path(tmp_path, "results.json").exists()
+
+
+def test_an_output_folder_that_cannot_be_made_is_one_line_before_any_measurement(tmp_path):
+    (tmp_path / "a-file").write_text("")
+    command = [
+        sys.executable,
+        str(ROOT / "variance_bandit.py"),
+        "--quick",
+        "--output-dir",
+        str(tmp_path / "a-file" / "x"),
+    ]
+    result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2 and "measured" not in result.stdout
+    assert result.stderr.strip().splitlines() == [
+        f"error: cannot write to --output-dir '{tmp_path}/a-file/x': Not a directory"
+    ]

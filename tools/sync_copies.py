@@ -1,7 +1,8 @@
 """Copy the shared blocks of ppo_unimodal.py into the other scripts.
 
-Each script stands alone, so two blocks live in several files: the policy heads (with Agent)
-and the run helpers (rollouts, environments, normalization, evaluation, checkpoints, command line).
+Each training script stands alone, so three blocks live in all three: the policy heads (with
+Agent), the on-policy core (environments, normalization, the rollout, GAE, evaluation) and the
+plumbing (argument checks, run folder, checkpoints and resume, signals, summary, main).
 ppo_unimodal.py holds the reference copy: edit it there, then run this to update the others.
 tests/test_copies.py fails while any copy differs.
 
@@ -18,12 +19,10 @@ REFERENCE = "ppo_unimodal"
 # block name -> (first line of its banner text, text of its end line), and where it is copied
 BLOCKS = {
     "policy heads": ("# Policy heads. This block", "end of policy heads"),
-    "run helpers": ("# Rollouts, environments, normalization, evaluation, checkpoints.", "end of run helpers"),
+    "on-policy core": ("# The on-policy core:", "end of on-policy core"),
+    "plumbing": ("# Plumbing:", "end of plumbing"),
 }
-COPIES = {
-    "policy heads": ["trpo_unimodal", "acktr_unimodal", "variance_bandit"],
-    "run helpers": ["trpo_unimodal", "acktr_unimodal"],
-}
+COPIES = {name: ["trpo_unimodal", "acktr_unimodal"] for name in BLOCKS}
 
 
 def block_span(lines: list[str], name: str) -> tuple[int, int]:
