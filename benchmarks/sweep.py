@@ -161,6 +161,14 @@ def grid() -> list[Cell]:
             cells += [
                 Cell("inverted-pendulum", script, "InvertedPendulum-v4", policy, seed, steps) for seed in (4, 5, 6)
             ]
+    # the paper's headline at its budget (PPO Humanoid: unimodal 7072 against gaussian 4886 at 10M
+    # steps; HumanoidStandup 266878 against 189911), and Ant, which its table has beside the others
+    for group, env_id, steps in (("humanoid-10m", "Humanoid-v4", 10_000_000),
+                                 ("humanoidstandup", "HumanoidStandup-v4", 1_000_000)):  # fmt: skip
+        for policy in ("gaussian", "unimodal"):
+            cells += [Cell(group, "ppo", env_id, policy, seed, steps) for seed in SEEDS]
+    for policy in ("gaussian", "gaussian-tanh", "beta", "gibbs", "ordinal", "unimodal"):
+        cells += [Cell("ppo-heads", "ppo", "Ant-v4", policy, seed, 300_000) for seed in SEEDS]
     # the paper's largest gap (TRPO Humanoid: unimodal 4993 against gaussian 2955 at 10M steps)
     for policy in ("gaussian", "unimodal"):
         cells += [Cell("trpo-humanoid", "trpo", "Humanoid-v4", policy, seed, 3_000_000) for seed in SEEDS]
@@ -180,7 +188,7 @@ class Args:
     groups: list[str] = field(
         default_factory=lambda: ["ppo-heads", "trpo-acktr", "unimodal-variants", "ppo-humanoid", "ppo-num-envs",
                                  "inverted-pendulum", "humanoid-3m", "baseline-hopper", "baseline-more",
-                                 "trpo-humanoid"]
+                                 "trpo-humanoid", "humanoidstandup", "humanoid-10m"]
     )  # fmt: skip
     """groups of the grid to run, in this order"""
     workers: int = 2
@@ -264,6 +272,9 @@ def run_cell(cell: Cell) -> str:
         "eval_return": learning_curve(scalars, "eval/episodic_return"),
         "end_bin_mode_share": learning_curve(scalars, "head/end_bin_mode_share"),
         "modal_mass": learning_curve(scalars, "head/modal_mass"),
+        "tau": learning_curve(scalars, "head/tau"),
+        # the paper's metric is the mean of the last 20 evaluations: kept as logged, not binned
+        "last_evaluations": [event.value for event in scalars.get("eval/episodic_return", [])[-20:]],
         "final_head": final_scalars(scalars),
     }
     RECORDS.mkdir(parents=True, exist_ok=True)
@@ -275,6 +286,15 @@ def run_cell(cell: Cell) -> str:
 
 def load_records() -> list[dict]:
     return [json.loads(path.read_text()) for path in sorted(RECORDS.glob("*.json"))]
+
+
+def last_evaluations_mean(record: dict) -> float | None:
+    """The paper's metric for one run: the mean of its last 20 evaluations (the periodic ones of 5
+    episodes, then the final one of 10). Records written before they kept these values have only a
+    curve binned to 100 points, which holds them as logged when the run had fewer evaluations."""
+    curve = record.get("eval_return", [])
+    values = record.get("last_evaluations") or ([value for _, value in curve[-20:]] if len(curve) < 100 else [])
+    return float(np.mean(values)) if values else None
 
 
 def difference_of_means(a: list[float], b: list[float], resamples: int = 10_000) -> dict[str, float]:
@@ -328,6 +348,11 @@ def aggregate(cells: list[Cell]) -> None:
     lines += [
         "Final return: deterministic evaluation (10 episodes) at the end of each run, mean +- sample standard",
         "deviation (ddof 1) over seeds; then each seed's value, in seed order.",
+        "Last 20 evaluations: the paper's metric, each run's mean over its last 20 deterministic evaluations",
+        "(every 10 iterations, 5 episodes; the final one 10; all of them in a run of fewer), mean +- sample",
+        "std over seeds; '-' where a",
+        "record keeps no such values (a long run recorded before they were kept) or the run has no",
+        "periodic evaluations.",
         "Training return: the stochastic policy's episodes in the last 1 % of each run's steps (the last",
         "point of its learning curve), mean over seeds.",
         "Steps/s as measured inside the sweep, where --workers runs share the machine (benchmarks/speed.py",
@@ -345,9 +370,10 @@ def aggregate(cells: list[Cell]) -> None:
         seeds = ", ".join(map(str, sorted({cell.seed for cell in group_cells})))
         lines += [f"## {group}", "", f"Each run, e.g.: `python {example}` (seeds {seeds}).", ""]
         lines += [
-            "| script | env | head | K | steps | seeds done | final return | per seed | training return | steps/s | code |"
+            "| script | env | head | K | steps | seeds done | final return | per seed | last 20 evaluations "
+            "| training return | steps/s | code |"
         ]
-        lines += ["|---|---|---|---|---|---|---|---|---|---|---|"]
+        lines += ["|---|---|---|---|---|---|---|---|---|---|---|---|"]
         rows = {}
         for cell in group_cells:
             rows.setdefault((cell.script, cell.env_id, cell.label, cell.num_bins, cell.total_timesteps), []).append(
@@ -361,13 +387,18 @@ def aggregate(cells: list[Cell]) -> None:
             if len(returns) == 1:
                 result = f"{returns[0]:.0f} (one seed)"
             per_seed = ", ".join(f"{value:.0f}" for value in returns) or "-"
+            paper = [last_evaluations_mean(record) for record in done]
+            paper = [value for value in paper if value is not None and len(paper) == len(done)]
+            paper_metric = f"{np.mean(paper):.0f} +- {np.std(paper, ddof=1):.0f}" if len(paper) > 1 else "-"
+            if len(paper) == 1:
+                paper_metric = f"{paper[0]:.0f} (one seed)"
             rate = f"{np.mean(speed):.0f}" if speed else "-"
             last = [record["episodic_return"][-1][1] for record in done if record["episodic_return"]]
             training = f"{np.mean(last):.0f}" if last else "-"
             k = num_bins if label.split()[0] in ("gibbs", "ordinal", "unimodal") else "-"
             code = ", ".join(sorted({record.get("commit", "earlier") for record in done})) or "-"
             lines.append(
-                f"| {script} | {env_id} | {label} | {k} | {steps:,} | {len(done)}/{len(row_cells)} | {result} | {per_seed} | {training} | {rate} | {code} |"
+                f"| {script} | {env_id} | {label} | {k} | {steps:,} | {len(done)}/{len(row_cells)} | {result} | {per_seed} | {paper_metric} | {training} | {rate} | {code} |"
             )
         lines.append("")
         if group.startswith("baseline"):

@@ -5,6 +5,7 @@ import json
 import sys
 from dataclasses import replace
 
+import numpy as np
 import pytest
 from conftest import ROOT
 
@@ -32,7 +33,11 @@ def test_grid_is_the_promised_one():
 
     # six heads x three envs (two released variants more on HalfCheetah and Walker2d), two heads x two
     # scripts, three variants x two tau settings, six Humanoid heads at 1M and three at 3M
-    assert count("ppo-heads") == (6 * 3 + 2 * 2) * 3 and count("ppo-heads", env_id="Walker2d-v4") == 8 * 3
+    assert (
+        count("ppo-heads") == (6 * 4 + 2 * 2) * 3
+        and count("ppo-heads", env_id="Ant-v4") == 6 * 3
+        and count("ppo-heads", env_id="Walker2d-v4") == 8 * 3
+    )
     assert count("ppo-heads", variant="released", env_id="Hopper-v4") == 0
     # TRPO with the whole-batch Fisher (the earlier records) and with baselines' fifth of the batch
     assert count("trpo-acktr") == 3 * 2 * 3 and count("trpo-acktr", script="trpo", fvp_subsample=1) == 6
@@ -45,6 +50,7 @@ def test_grid_is_the_promised_one():
         6,
     }
     assert count("trpo-humanoid", total_timesteps=3_000_000) == 2 * 3
+    assert count("humanoid-10m", total_timesteps=10_000_000) == count("humanoidstandup", total_timesteps=1_000_000) == 6
     # the baseline groups: ours, ours with the library's value loss, the library; seeds 1-8 on Hopper
     assert count("baseline-hopper") == 3 * 8 and count("baseline-hopper", script="peer") == 8
     assert count("baseline-more") == 2 * 3 * 5 and count("baseline-more", library_value_loss=True) == 10
@@ -108,10 +114,10 @@ def test_aggregate_writes_mean_and_std_over_seeds_and_the_reading(sandbox):
     results = (sandbox / "RESULTS.md").read_text()
     # the sample standard deviation (ddof 1) of 1000 and 3000 is 1414, and each seed's value follows
     assert (
-        "| ppo | Hopper-v4 | gaussian | - | 300,000 | 2/3 | 2000 +- 1414 | 1000, 3000 | 2000 | 500 | abc1234, earlier |"
+        "| ppo | Hopper-v4 | gaussian | - | 300,000 | 2/3 | 2000 +- 1414 | 1000, 3000 | - | 2000 | 500 | abc1234, earlier |"
         in results
     )
-    assert "| ppo | Hopper-v4 | ordinal | 11 | 300,000 | 0/1 | - | - | - | - | - |" in results
+    assert "| ppo | Hopper-v4 | ordinal | 11 | 300,000 | 0/1 | - | - | - | - | - | - |" in results
     assert results.rstrip().endswith("hand-written")
 
 
@@ -137,3 +143,11 @@ def test_the_peer_and_library_value_loss_cells():
     whole = sweep.Cell("trpo-acktr", "trpo", "Hopper-v4", "gaussian", 1, 300_000, fvp_subsample=1)
     assert whole.run_id == "trpo__Hopper-v4__gaussian__K11__300000__fvp1__s1"
     assert whole.command()[whole.command().index("--fvp-subsample") + 1] == "1"
+
+
+def test_the_paper_metric_is_the_mean_of_the_last_20_evaluations():
+    logged = {"last_evaluations": [1.0] * 5 + [3.0] * 15, "eval_return": [(step, 0.0) for step in range(100)]}
+    assert sweep.last_evaluations_mean(logged) == 2.5
+    short = {"eval_return": [(step, float(step)) for step in range(30)]}  # fewer than 100: as logged
+    assert sweep.last_evaluations_mean(short) == np.mean(range(10, 30))
+    assert sweep.last_evaluations_mean({"eval_return": [(step, 1.0) for step in range(100)]}) is None  # binned
