@@ -86,10 +86,13 @@ class Args:
     """name of the run folder; default: env__acktr__policy__seed__time"""
 
     # --- policy head ---
-    policy: Literal["gaussian", "gaussian-tanh", "beta", "gibbs", "ordinal", "unimodal"] = "unimodal"
-    """policy head; the discrete ones split each action dimension into --num-bins bins"""
+    policy: Literal["gaussian", "gaussian-tanh", "beta", "gibbs", "ordinal", "unimodal", "discrete-gaussian"] = (
+        "unimodal"
+    )
+    """policy head; the discrete ones (gibbs, ordinal, unimodal, discrete-gaussian) split each action
+    dimension into --num-bins bins"""
     num_bins: int = 11
-    """K, bins per action dimension (gibbs, ordinal, unimodal)"""
+    """K, bins per action dimension (the discrete heads)"""
     tau: float | None = None
     """softmax temperature (default: 2.5 for unimodal as in the paper, 1.5 for gibbs; with
     --learn-tau the start value, by default the middle of the bounds when 1.5 or 2.5 is not inside)"""
@@ -177,6 +180,7 @@ ALGORITHM = "acktr"
 # ======================================================================================
 
 DEFAULT_TAU = {"unimodal": 2.5, "gibbs": 1.5}  # the paper's settings
+DISCRETE_HEADS = ("gibbs", "ordinal", "unimodal", "discrete-gaussian")  # the heads over --num-bins bins
 
 
 def resolved_tau(args) -> float | None:
@@ -420,6 +424,28 @@ class UnimodalHead(DiscreteHead):
         return super().diagnostics(features) | {"poisson_rate": self.poisson_rate(features).mean().item()}
 
 
+class DiscreteGaussianHead(DiscreteHead):
+    """The gaussian head discretized onto the bins: logit_j = -(b_j - mu)^2 / (2 sigma^2) over the
+    bin values b_j, with mu from the torso exactly as the gaussian's mean (same layer, same
+    initialization) and sigma = exp(log_std) a state-independent parameter per dimension (init 1).
+    Its log-probability is quadratic, hence concave, in j: unimodal for every mu, sigma and K, and
+    as sharp or as wide as it wants anywhere in the range, with D outputs as the gaussian. Beside
+    gaussian and unimodal it separates what discretization does from what the Poisson shape (a
+    width tied to the mode) does."""
+
+    def __init__(self, hidden: int, action_dim: int, num_bins: int):
+        super().__init__(action_dim, num_bins)
+        self.mean = layer_init(nn.Linear(hidden, action_dim), std=0.01)
+        self.log_std = nn.Parameter(torch.zeros(action_dim))
+
+    def logits(self, features: torch.Tensor) -> torch.Tensor:
+        mean, std = self.mean(features).unsqueeze(-1), self.log_std.exp().unsqueeze(-1)
+        return -0.5 * ((self.bin_values - mean) / std) ** 2
+
+    def diagnostics(self, features: torch.Tensor) -> dict[str, float]:
+        return super().diagnostics(features) | {"std": self.log_std.exp().mean().item()}
+
+
 def make_head(args, hidden: int, action_dim: int) -> nn.Module:
     if args.policy in ("gaussian", "gaussian-tanh"):
         return GaussianHead(hidden, action_dim, tanh_mean=args.policy == "gaussian-tanh")
@@ -427,6 +453,8 @@ def make_head(args, hidden: int, action_dim: int) -> nn.Module:
         return BetaHead(hidden, action_dim)
     if args.policy == "ordinal":
         return OrdinalHead(hidden, action_dim, args.num_bins, args.ordinal_variant)
+    if args.policy == "discrete-gaussian":
+        return DiscreteGaussianHead(hidden, action_dim, args.num_bins)
     temperature = Temperature(action_dim, resolved_tau(args), args.learn_tau, args.tau_min, args.tau_max)
     if args.policy == "gibbs":
         return GibbsHead(hidden, action_dim, args.num_bins, temperature)
@@ -944,7 +972,7 @@ def check_positive(args, *names: str, or_zero: bool = False) -> None:
 
 def check_policy_args(args) -> None:
     """Reject head settings that have no meaning, with a message that says why."""
-    if args.policy in ("gibbs", "ordinal", "unimodal") and args.num_bins < 2:
+    if args.policy in DISCRETE_HEADS and args.num_bins < 2:
         raise UsageError(f"--num-bins must be at least 2 (got {args.num_bins})")
     for name in ("tau", "learn_tau"):
         if getattr(args, name) not in (None, False) and args.policy not in DEFAULT_TAU:

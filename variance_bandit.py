@@ -35,7 +35,7 @@ import tyro
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from ppo_unimodal import UsageError, layer_init, make_head  # noqa: E402
 
-HeadLabel = Literal["gibbs", "ordinal", "unimodal-poisson", "unimodal-paper", "unimodal-released"]
+HeadLabel = Literal["gibbs", "ordinal", "unimodal-poisson", "unimodal-paper", "unimodal-released", "discrete-gaussian"]
 
 
 @dataclasses.dataclass
@@ -112,7 +112,7 @@ PARAMETER_GROUPS = ("output", "torso")  # the head's Linear (and log-std), and t
 def make_actors(label: str, num_bins: int | None, args: Args, log_std: float | None = None) -> tuple[list, dict]:
     """One actor per seed, built as the training scripts build theirs (torch.manual_seed, Agent.actor_torso's torso,
     make_head), in float64 so that the exact moments are exact to ~1e-16; and their parameters, stacked."""
-    policy, _, variant = label.partition("-")
+    policy, _, variant = label.partition("-") if label.startswith("unimodal") else (label, "", "")
     fields = SimpleNamespace(policy=policy, num_bins=num_bins, tau={"unimodal": args.unimodal_tau, "gibbs": args.gibbs_tau}.get(policy),
                              learn_tau=False, tau_min=1.5, tau_max=3.0, unimodal_variant=variant or "poisson", ordinal_variant="formula")  # fmt: skip
     obs_dim, hidden, actors = args.obs_dim, args.hidden_size, []

@@ -94,7 +94,7 @@ class Cell:
         command = [sys.executable, str(ROOT / f"{self.script}_unimodal.py"), "--env-id", self.env_id]
         command += ["--policy", self.policy, "--seed", str(self.seed), "--total-timesteps", str(self.total_timesteps)]
         command += ["--output-dir", str(RUNS), "--run-name", self.run_id, "--torch-threads", "1"]
-        if self.policy in ("gibbs", "ordinal", "unimodal"):
+        if self.policy in ("gibbs", "ordinal", "unimodal", "discrete-gaussian"):
             command += ["--num-bins", str(self.num_bins)]
         if self.policy == "unimodal":
             command += ["--unimodal-variant", self.variant]
@@ -169,6 +169,12 @@ def grid() -> list[Cell]:
             cells += [Cell(group, "ppo", env_id, policy, seed, steps) for seed in SEEDS]
     for policy in ("gaussian", "gaussian-tanh", "beta", "gibbs", "ordinal", "unimodal"):
         cells += [Cell("ppo-heads", "ppo", "Ant-v4", policy, seed, 300_000) for seed in SEEDS]
+    # where the gain comes from: the gaussian discretized onto the same bins, beside every head
+    # (discretization alone), and on Humanoid beside gaussian and unimodal (poisson) at 1M and 3M
+    for env_id in ("Hopper-v4", "HalfCheetah-v4", "Walker2d-v4", "Ant-v4"):
+        cells += [Cell("discrete-gaussian", "ppo", env_id, "discrete-gaussian", seed, 300_000) for seed in SEEDS]
+    for steps in (1_000_000, 3_000_000):
+        cells += [Cell("discrete-gaussian", "ppo", "Humanoid-v4", "discrete-gaussian", seed, steps) for seed in SEEDS]
     # the paper's largest gap (TRPO Humanoid: unimodal 4993 against gaussian 2955 at 10M steps)
     for policy in ("gaussian", "unimodal"):
         cells += [Cell("trpo-humanoid", "trpo", "Humanoid-v4", policy, seed, 3_000_000) for seed in SEEDS]
@@ -188,7 +194,7 @@ class Args:
     groups: list[str] = field(
         default_factory=lambda: ["ppo-heads", "trpo-acktr", "unimodal-variants", "ppo-humanoid", "ppo-num-envs",
                                  "inverted-pendulum", "humanoid-3m", "baseline-hopper", "baseline-more",
-                                 "trpo-humanoid", "humanoidstandup", "humanoid-10m"]
+                                 "trpo-humanoid", "humanoidstandup", "humanoid-10m", "discrete-gaussian"]
     )  # fmt: skip
     """groups of the grid to run, in this order"""
     workers: int = 2
@@ -395,7 +401,7 @@ def aggregate(cells: list[Cell]) -> None:
             rate = f"{np.mean(speed):.0f}" if speed else "-"
             last = [record["episodic_return"][-1][1] for record in done if record["episodic_return"]]
             training = f"{np.mean(last):.0f}" if last else "-"
-            k = num_bins if label.split()[0] in ("gibbs", "ordinal", "unimodal") else "-"
+            k = num_bins if label.split()[0] in ("gibbs", "ordinal", "unimodal", "discrete-gaussian") else "-"
             code = ", ".join(sorted({record.get("commit", "earlier") for record in done})) or "-"
             lines.append(
                 f"| {script} | {env_id} | {label} | {k} | {steps:,} | {len(done)}/{len(row_cells)} | {result} | {per_seed} | {paper_metric} | {training} | {rate} | {code} |"

@@ -23,6 +23,7 @@ HEAD_TAGS = {
     "gibbs": {"head/tau", "head/modal_mass", "head/end_bin_mode_share", "head/end_bin_mode_share_max"},
     "ordinal": {"head/modal_mass", "head/end_bin_mode_share", "head/end_bin_mode_share_max"},
     "unimodal": {"head/tau", "head/poisson_rate", "head/modal_mass", "head/end_bin_mode_share"},
+    "discrete-gaussian": {"head/std", "head/modal_mass", "head/end_bin_mode_share", "head/end_bin_mode_share_max"},
 }
 
 

@@ -146,13 +146,14 @@ def test_factors_change_only_in_the_fisher_pass():
         )
 
 
+@pytest.mark.parametrize("policy", ["gaussian", "discrete-gaussian"])
 @pytest.mark.parametrize("lr", [1e-3, 0.1, 10.0])
-def test_scaled_step_respects_the_trust_region(lr):
+def test_scaled_step_respects_the_trust_region(lr, policy):
     """After scaling, 0.5 lr^2 nu^2 sum <V, dW> (the quadratic KL the K-FAC Fisher predicts
     for the step, checked here against the dense damped Fisher) is at most kl_clip / 2."""
     torch.manual_seed(1)
     kl_clip = 1e-3
-    agent = small_agent("gaussian").double()
+    agent = small_agent(policy).double()  # both: a Linear mean layer (K-FAC) and a log-std (plain gradient)
     optimizer = acktr.KFAC([agent.actor_torso, agent.head], lr=lr, kl_clip=kl_clip, damping=1e-2, momentum=0.0)
     assert [tuple(p.shape) for p in optimizer.other_params] == [(2,)]  # log_std: plain gradient
     info, kl_of_step = step_and_dense_kl(agent, optimizer)

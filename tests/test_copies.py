@@ -28,7 +28,10 @@ def test_the_variance_study_imports_the_trained_heads():
     assert variance_bandit.make_head is reference.make_head and variance_bandit.layer_init is reference.layer_init
 
 
-CONFIGS = [(policy, "poisson", False) for policy in ("gaussian", "gaussian-tanh", "beta", "gibbs", "ordinal")]
+CONFIGS = [
+    (policy, "poisson", False)
+    for policy in ("gaussian", "gaussian-tanh", "beta", "gibbs", "ordinal", "discrete-gaussian")
+]
 CONFIGS += [("unimodal", variant, False) for variant in ("poisson", "paper", "released")] + [
     ("unimodal", "poisson", True)
 ]

@@ -16,7 +16,7 @@ import ppo_unimodal as ppo
 OBS_DIM, ACTION_DIM, BATCH = 7, 3, 16
 
 # (policy, unimodal variant, learn tau): every head and every unimodal variant
-HEADS = ("gaussian", "gaussian-tanh", "beta", "gibbs", "ordinal", "unimodal")
+HEADS = ("gaussian", "gaussian-tanh", "beta", "gibbs", "ordinal", "unimodal", "discrete-gaussian")
 CONFIGS = [(policy, "poisson", False) for policy in HEADS]
 CONFIGS += [("unimodal", "paper", False), ("unimodal", "released", False), ("ordinal", "released", False)]
 CONFIGS += [("unimodal", "poisson", True), ("gibbs", "poisson", True)]
@@ -47,7 +47,11 @@ def make_agent(policy, variant="poisson", learn_tau=False, seed=0, spread=3.0, *
     agent = ppo.Agent(OBS_DIM, ACTION_DIM, head_args(policy, variant, learn_tau, **kwargs))
     with torch.no_grad():
         for name, parameter in agent.head.named_parameters():
-            if name != "rate.bias":  # keep the unimodal rate near the centre of the bins
+            if policy == "discrete-gaussian" and name == "log_std":
+                # sigma 0.37 to 1.35: a much sharper head puts some bins below float32's smallest
+                # probability, where torch's categorical KL is inf, not the finite true value
+                parameter.copy_(torch.linspace(-1.0, 0.3, parameter.numel()))
+            elif name != "rate.bias":  # keep the unimodal rate near the centre of the bins
                 parameter.add_(spread * torch.randn_like(parameter) / math.sqrt(parameter.shape[-1]))
     return agent
 
@@ -72,15 +76,19 @@ def test_log_prob_entropy_kl_match_brute_force(policy, variant, learn_tau):
         p, q = p_agent.distribution(obs), q_agent.distribution(obs)
         sample = p.sample()
         assert sample.shape == (BATCH, ACTION_DIM)
-        if policy in ("gibbs", "ordinal", "unimodal"):
-            p_table, q_table = p.base_dist.probs, q.base_dist.probs
+        if policy in ppo.DISCRETE_HEADS:
+            p_table = p.base_dist.probs
             assert p_table.shape == (BATCH, ACTION_DIM, 5)
             assert (p_table >= 0).all()
             torch.testing.assert_close(p_table.sum(-1), torch.ones(BATCH, ACTION_DIM))
-            chosen = p_table.gather(-1, sample.long().unsqueeze(-1)).squeeze(-1)
-            expected_log_prob = chosen.log().sum(-1)
-            expected_entropy = -(p_table * p_table.log()).sum((-1, -2))
-            expected_kl = (p_table * (p_table.log() - q_table.log())).sum((-1, -2))
+            # log-probabilities as the normalized logits: a sharp discrete-gaussian has bins whose
+            # probability rounds to 0 in float32, and 0 * log 0 would be NaN
+            log_p, log_q = p.base_dist.logits, q.base_dist.logits
+            torch.testing.assert_close(log_p.exp(), p_table)
+            chosen = log_p.gather(-1, sample.long().unsqueeze(-1)).squeeze(-1)
+            expected_log_prob = chosen.sum(-1)
+            expected_entropy = -(p_table * log_p).sum((-1, -2))
+            expected_kl = (p_table * (log_p - log_q)).sum((-1, -2))
         elif policy == "beta":
             a1, b1 = p.base_dist.concentration1, p.base_dist.concentration0
             a2, b2 = q.base_dist.concentration1, q.base_dist.concentration0
@@ -125,7 +133,7 @@ def test_actions_inside_bounds(policy, variant, learn_tau):
         deterministic = agent.deterministic_action(obs)
     assert actions.shape == (50, BATCH, ACTION_DIM) and deterministic.shape == (BATCH, ACTION_DIM)
     assert actions.abs().max() <= 1 and deterministic.abs().max() <= 1
-    if policy in ("gibbs", "ordinal", "unimodal"):  # bin j stands for -1 + 2j / (K - 1)
+    if policy in ppo.DISCRETE_HEADS:  # bin j stands for -1 + 2j / (K - 1)
         bins = torch.linspace(-1, 1, 5)
         assert torch.isclose(actions.unsqueeze(-1), bins).any(-1).all()
 
@@ -341,3 +349,63 @@ def test_ordinal_variants_agree_at_initialization_and_part_for_equal_scores():
             head, features = ordinal_head_with_scores([[score] * 11], variant)
             modes[variant] = int(head(features).base_dist.probs[0, 0].argmax())
         assert modes == {"formula": formula_mode, "released": released_mode}, (score, modes)
+
+
+# --------------------------------------------------------------------------------------
+# The discretized gaussian
+# --------------------------------------------------------------------------------------
+
+
+def discrete_gaussian_head(mean: float, std: float, num_bins: int) -> ppo.DiscreteGaussianHead:
+    """A head whose mean layer outputs `mean` for every input and whose sigma is `std`."""
+    head = ppo.DiscreteGaussianHead(4, 1, num_bins)
+    with torch.no_grad():
+        head.mean.weight.zero_(), head.mean.bias.fill_(mean), head.log_std.fill_(math.log(std))
+    return head
+
+
+def test_discrete_gaussian_is_the_gaussian_on_the_bins_with_its_parameters():
+    """Same parameter count and initialization as the gaussian head; p_j proportional to
+    exp(-(b_j - mu)^2 / (2 sigma^2)) over the bin values b_j."""
+    torch.manual_seed(0)
+    gaussian = ppo.Agent(OBS_DIM, ACTION_DIM, head_args("gaussian"))
+    torch.manual_seed(0)
+    discrete = ppo.Agent(OBS_DIM, ACTION_DIM, head_args("discrete-gaussian", num_bins=7))
+    for (name, a), (other, b) in zip(gaussian.named_parameters(), discrete.named_parameters(), strict=True):
+        assert name == other and torch.equal(a, b), name  # the same layers, the same random stream
+    obs = observations()
+    with torch.no_grad():
+        head = discrete.head
+        head.log_std.copy_(torch.tensor([-1.0, 0.0, 0.5]))
+        features = discrete.actor_torso(obs)
+        mean, std = head.mean(features), head.log_std.exp()
+        bins = torch.linspace(-1, 1, 7)
+        expected = torch.softmax(-((bins - mean.unsqueeze(-1)) ** 2) / (2 * std.unsqueeze(-1) ** 2), -1)
+        torch.testing.assert_close(head(features).base_dist.probs, expected)
+        assert head.diagnostics(features)["std"] == pytest.approx(std.mean().item())
+
+
+@pytest.mark.parametrize("num_bins", [2, 5, 11, 21])
+def test_discrete_gaussian_is_unimodal_for_every_mean_and_width(num_bins):
+    """log p_j is quadratic in j, so p rises to its mode and falls after it; no NaN for sigma down
+    to 1e-3 or a mean far outside [-1, 1]. The mode is the bin nearest the mean, clipped."""
+    for mean in (-5.0, -1.3, -1.0, -0.37, 0.0, 0.21, 0.99, 1.0, 4.0):
+        for std in (1e-3, 0.01, 0.1, 0.5, 1.0, 3.0, 30.0):
+            head = discrete_gaussian_head(mean, std, num_bins)
+            with torch.no_grad():
+                probs = head(torch.zeros(1, 4)).base_dist.probs[0, 0].double()
+            assert torch.isfinite(probs).all() and abs(probs.sum().item() - 1) < 1e-5, (mean, std)
+            mode = int(probs.argmax())
+            differences = probs.diff()
+            assert (differences[:mode] >= -1e-7).all() and (differences[mode:] <= 1e-7).all(), (mean, std, probs)
+            nearest = int(torch.argmin((torch.linspace(-1, 1, num_bins) - mean).abs()))
+            assert probs[nearest] == pytest.approx(probs.max().item()), (mean, std)
+
+
+def test_discrete_gaussian_can_be_sharp_anywhere():
+    """Unlike the Poisson head at tau 2.5 (at most about 0.13 on the centre bin of K = 11), it can
+    put nearly all its mass on any bin."""
+    for bin_value in torch.linspace(-1, 1, 11).tolist():
+        with torch.no_grad():
+            probs = discrete_gaussian_head(bin_value, 0.02, 11)(torch.zeros(1, 4)).base_dist.probs[0, 0]
+        assert probs.max() > 0.999

@@ -19,7 +19,7 @@ import ppo_unimodal as ppo
 # 2 iterations of 64 steps, minibatches of 16, no periodic evaluation
 TINY = dict(env_id="Hopper-v4", num_steps=64, total_timesteps=128, num_minibatches=4, update_epochs=2,
             eval_every=0, final_eval_episodes=1)  # fmt: skip
-HEAD_RUNS = [(policy, "poisson") for policy in ("gaussian", "gaussian-tanh", "beta", "gibbs", "ordinal", "unimodal")]
+HEAD_RUNS = [(policy, "poisson") for policy in HEAD_TAGS]  # every --policy
 HEAD_RUNS += [("unimodal", "paper"), ("unimodal", "released")]
 
 
@@ -271,7 +271,7 @@ def test_eta_shows_days():
 
 
 @pytest.mark.learning
-@pytest.mark.parametrize("policy", ["unimodal", "gaussian"])
+@pytest.mark.parametrize("policy", ["unimodal", "gaussian", "discrete-gaussian"])
 def test_learns_inverted_pendulum(tmp_path, policy):
     summary = train_in_process(ppo, tmp_path, env_id="InvertedPendulum-v4", policy=policy, total_timesteps=50_000,
                                seed=1, eval_every=0)  # fmt: skip

@@ -50,6 +50,7 @@ def test_grid_is_the_promised_one():
         6,
     }
     assert count("trpo-humanoid", total_timesteps=3_000_000) == 2 * 3
+    assert count("discrete-gaussian") == (4 + 2) * 3 and count("discrete-gaussian", env_id="Humanoid-v4") == 6
     assert count("humanoid-10m", total_timesteps=10_000_000) == count("humanoidstandup", total_timesteps=1_000_000) == 6
     # the baseline groups: ours, ours with the library's value loss, the library; seeds 1-8 on Hopper
     assert count("baseline-hopper") == 3 * 8 and count("baseline-hopper", script="peer") == 8

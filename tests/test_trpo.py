@@ -28,8 +28,9 @@ HEAD_CASES = [
     ("unimodal", {"unimodal_variant": "released"}),
     ("unimodal", {"learn_tau": True}),
     ("gibbs", {"learn_tau": True, "tau": 2.0}),
+    ("discrete-gaussian", {}),
 ]
-DISCRETE_CASES = [case for case in HEAD_CASES if case[0] in ("gibbs", "ordinal", "unimodal")]
+DISCRETE_CASES = [case for case in HEAD_CASES if case[0] in trpo.DISCRETE_HEADS]
 CONTINUOUS_CASES = [case for case in HEAD_CASES if case[0] in ("gaussian", "gaussian-tanh", "beta")]
 
 

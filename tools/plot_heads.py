@@ -44,6 +44,15 @@ def head_probs(policy: str, outputs: list[float], tau: float | None = None, **va
         return head.logits(torch.zeros(1, 1))[0].softmax(-1)
 
 
+def discrete_gaussian_probs(mean: float, stds: list[float]) -> torch.Tensor:
+    """The discrete-gaussian head's probabilities for one mean and each sigma, shape (curves, K)."""
+    args = SimpleNamespace(policy="discrete-gaussian", num_bins=K)
+    head = ppo.make_head(args, 1, len(stds))
+    with torch.no_grad():
+        head.mean.weight.zero_(), head.mean.bias.fill_(mean), head.log_std.copy_(torch.tensor(stds).log())
+        return head.logits(torch.zeros(1, 1))[0].softmax(-1)
+
+
 def panel(axis, title: str, curves: torch.Tensor, labels: list[str]) -> None:
     for probs, label in zip(curves, labels, strict=True):
         style = "--" if label.startswith("released") else "-"  # the ordinal variants overlap
@@ -58,7 +67,7 @@ def main() -> None:
     rates = [0.69, 3.5, 5.5, 8.5]  # 0.69 = softplus(0): the rate of a zero bias; 5.5: our initial rate
     rate_labels = [f"f = {rate}" for rate in rates]
     poisson = head_probs("unimodal", rates, tau=2.5)
-    figure, axes = plt.subplots(2, 3, figsize=(13, 7))
+    figure, axes = plt.subplots(2, 4, figsize=(17, 7))
     panel(axes[0, 0], "unimodal, poisson (correct): softmax(+h / 2.5)", poisson, rate_labels)
     taus = [0.5, 1.0, 2.5, 3.0]
     by_tau = torch.stack([head_probs("unimodal", [5.5], tau=tau)[0] for tau in taus])
@@ -74,6 +83,11 @@ def main() -> None:
     ordinal = torch.cat([head_probs("ordinal", scores, ordinal_variant=v) for v in ("formula", "released")])
     labels = [f"{variant}, all scores {score}" for variant in ("formula", "released") for score in scores]
     panel(axes[1, 2], "ordinal, equal scores (0 = init): the variants mirror each other", ordinal, labels)
+    stds = [0.1, 0.3, 1.0]  # 1: its initial sigma
+    sharp = torch.cat([discrete_gaussian_probs(0.0, stds), discrete_gaussian_probs(-0.7, stds[:1])])
+    labels = [f"mu = 0, sigma = {std}" for std in stds] + ["mu = -0.7, sigma = 0.1"]
+    panel(axes[0, 3], "discrete-gaussian, logit -(b - mu)^2 / (2 sigma^2)", sharp, labels)
+    axes[1, 3].axis("off")
     for axis in axes.flat:
         axis.set_ylabel("probability", fontsize=8)
     figure.suptitle(f"The discrete heads over K = {K} bins (f: Poisson rate of the head's output)")
