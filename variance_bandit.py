@@ -113,8 +113,9 @@ def make_actors(label: str, num_bins: int | None, args: Args, log_std: float | N
     """One actor per seed, built as the training scripts build theirs (torch.manual_seed, Agent.actor_torso's torso,
     make_head), in float64 so that the exact moments are exact to ~1e-16; and their parameters, stacked."""
     policy, _, variant = label.partition("-") if label.startswith("unimodal") else (label, "", "")
-    fields = SimpleNamespace(policy=policy, num_bins=num_bins, tau={"unimodal": args.unimodal_tau, "gibbs": args.gibbs_tau}.get(policy),
-                             learn_tau=False, tau_min=1.5, tau_max=3.0, unimodal_variant=variant or "poisson", ordinal_variant="formula")  # fmt: skip
+    tau = {"unimodal": args.unimodal_tau, "gibbs": args.gibbs_tau}.get(policy)
+    fields = SimpleNamespace(policy=policy, num_bins=num_bins, tau=tau, learn_tau=False, tau_min=1.5, tau_max=3.0,
+                             unimodal_variant=variant or "poisson", ordinal_variant="formula")  # fmt: skip
     obs_dim, hidden, actors = args.obs_dim, args.hidden_size, []
     for seed in range(args.seed, args.seed + args.num_inits):
         torch.manual_seed(seed)
@@ -252,12 +253,14 @@ def study(label: str, args: Args, state: torch.Tensor, num_bins: int | None, sig
     for index in range(args.mc_inits):
         seed = args.seed + (7919 * (index + 1) if discrete else 104729 * (index + 1) + round(1e6 * sigma))
         baseline = float(results[settings[1]]["expected_reward"][index])
-        coefficients = (lambda a: torch.full_like(a, args.constant_reward), lambda a: reward(a) - baseline)  # noqa: B023
+        constant = lambda a: torch.full_like(a, args.constant_reward)  # noqa: E731
+        coefficients = (constant, lambda a: reward(a) - baseline)  # noqa: B023
         for setting, coefficient in zip(settings, coefficients, strict=True):
             estimate, error = monte_carlo(actors[index], state, coefficient, seed, args.mc_samples, batch_size, bins)
             exact = float(results[setting]["tr_var"][index])
-            checks.append(dict(setting=setting, head=label, num_bins=num_bins, sigma=sigma, init=index, exact=exact, monte_carlo=estimate,
-                               standard_error=error, z=(estimate - exact) / error if error > 0 else None))  # fmt: skip
+            z = (estimate - exact) / error if error > 0 else None
+            checks.append(dict(setting=setting, head=label, num_bins=num_bins, sigma=sigma, init=index, exact=exact,
+                               monte_carlo=estimate, standard_error=error, z=z))  # fmt: skip
     if discrete:
         # Exact gradient ascent on J = sum_j p_j r(a_j); one Adam on the stacked parameters is N independent
         # Adams, since Adam acts elementwise and the sum of the N objectives separates.
@@ -278,7 +281,8 @@ def make_tables(stats: dict, checks: list[dict], args: Args) -> list[str]:
 
     def table(title: str, header: list[str], rows: list[list[str]]) -> str:
         widths = [max(map(len, column)) for column in zip(header, *rows, strict=True)]
-        lines = ["| " + " | ".join(map(str.ljust, row, widths)) + " |" for row in [header, ["-" * w for w in widths], *rows]]  # fmt: skip
+        rule = ["-" * width for width in widths]
+        lines = ["| " + " | ".join(map(str.ljust, row, widths)) + " |" for row in [header, rule, *rows]]
         return f"**{title}**\n\n" + "\n".join(lines)
 
     def z_scores(no_spread: str, **where) -> str:
@@ -286,32 +290,43 @@ def make_tables(stats: dict, checks: list[dict], args: Args) -> list[str]:
         return ", ".join(no_spread if check["z"] is None else f"{check['z']:+.1f}" for check in chosen)
 
     heads = list(args.heads)
-    # fmt: off
+    paper = f"Paper's setting (r(a) = {args.constant_reward:.3g}, at initialization)"
     specs = [  # (title, setting, cell template)
-        (f"Paper's setting (r(a) = {args.constant_reward:.3g}, at initialization): tr Var[g], mean ± std over {args.num_inits} initializations", "constant_init", "{tr_var[mean]:.3g} ± {tr_var[std]:.3g}"),
-        ("Paper's setting: tr Var[g], median [25 %, 75 %]", "constant_init", "{tr_var[median]:.3g} [{tr_var[q25]:.3g}, {tr_var[q75]:.3g}]"),
-        ("Paper's setting: tr Var[g] over the output layer / over the torso (means)", "constant_init", "{tr_var_output[mean]:.3g} / {tr_var_torso[mean]:.3g}"),
-    ]
-    for setting, when in [("quadratic_init", "at initialization")] + [(f"quadratic_trained{s}", f"after {s} Adam steps (lr {args.learning_rate:.3g})") for s in sorted(args.train_steps)]:
-        specs += [(f"r(a) = 1 - (a - {args.reward_peak:.3g})^2 with baseline E[r], {when}: tr Var[g] mean; SNR median", setting, "{tr_var[mean]:.3g}; {snr[median]:.3g}"),
-                  (f"The policy {when}: E[r]; modal mass; tr Var[g] under r = R (means)", setting, "{expected_reward[mean]:.3f}; {modal_mass[mean]:.2f}; {tr_var_constant[mean]:.3g}")]
+        (f"{paper}: tr Var[g], mean ± std over {args.num_inits} initializations", "constant_init",
+         "{tr_var[mean]:.3g} ± {tr_var[std]:.3g}"),
+        ("Paper's setting: tr Var[g], median [25 %, 75 %]", "constant_init",
+         "{tr_var[median]:.3g} [{tr_var[q25]:.3g}, {tr_var[q75]:.3g}]"),
+        ("Paper's setting: tr Var[g] over the output layer / over the torso (means)", "constant_init",
+         "{tr_var_output[mean]:.3g} / {tr_var_torso[mean]:.3g}"),
+    ]  # fmt: skip
+    lr = args.learning_rate
+    trained = [(f"quadratic_trained{s}", f"after {s} Adam steps (lr {lr:.3g})") for s in sorted(args.train_steps)]
+    for setting, when in [("quadratic_init", "at initialization"), *trained]:
+        quadratic = f"r(a) = 1 - (a - {args.reward_peak:.3g})^2 with baseline E[r], {when}"
+        specs += [(f"{quadratic}: tr Var[g] mean; SNR median", setting, "{tr_var[mean]:.3g}; {snr[median]:.3g}"),
+                  (f"The policy {when}: E[r]; modal mass; tr Var[g] under r = R (means)", setting,
+                   "{expected_reward[mean]:.3f}; {modal_mass[mean]:.2f}; {tr_var_constant[mean]:.3g}")]  # fmt: skip
     gaussian = {  # column: (setting, cell template); rows sigma
         "tr Var (r = R) mean ± std": ("gaussian_constant", "{tr_var[mean]:.3g} ± {tr_var[std]:.3g}"),
         "output / torso": ("gaussian_constant", "{tr_var_output[mean]:.3g} / {tr_var_torso[mean]:.3g}"),
-        "tr Var quadratic": ("gaussian_quadratic", "{tr_var[mean]:.3g}"), "SNR median": ("gaussian_quadratic", "{snr[median]:.3g}"), "E[r]": ("gaussian_quadratic", "{expected_reward[mean]:.3f}"),
-    }
-    # fmt: on
+        "tr Var quadratic": ("gaussian_quadratic", "{tr_var[mean]:.3g}"),
+        "SNR median": ("gaussian_quadratic", "{snr[median]:.3g}"),
+        "E[r]": ("gaussian_quadratic", "{expected_reward[mean]:.3f}"),
+    }  # fmt: skip
     tables = []
     for title, setting, cell in specs:
         rows = [[str(k)] + [cell.format(**stats[(setting, h, k, None)]) for h in heads] for k in args.num_bins]
         tables.append(table(title, ["K", *heads], rows))
     if args.mc_inits:
         rows = [[str(k)] + [z_scores("all one bin", head=h, num_bins=k) for h in heads] for k in args.num_bins]
-        title = f"Monte-Carlo check: (MC - exact) / SE, r = R then quadratic, for the first {args.mc_inits} initialization(s), {args.mc_samples} samples each"  # fmt: skip
+        title = (f"Monte-Carlo check: (MC - exact) / SE, r = R then quadratic, for the first {args.mc_inits} "
+                 f"initialization(s), {args.mc_samples} samples each")  # fmt: skip
         tables.insert(3, table(title, ["K", *heads], rows))
-    rows = [[f"{s:.3g}"] + [cell.format(**stats[(setting, "gaussian", None, s)]) for setting, cell in gaussian.values()] for s in args.sigmas]  # fmt: skip
+    rows = [[f"{s:.3g}"] + [cell.format(**stats[(setting, "gaussian", None, s)]) for setting, cell in gaussian.values()]
+            for s in args.sigmas]  # fmt: skip
     rows = [row + [z_scores("no spread", sigma=s)] for row, s in zip(rows, args.sigmas, strict=True)]
-    title = f"Gaussian reference (log-std = log sigma, at initialization, {args.num_inits} initializations; quadrature; MC z = (MC - exact) / SE, r = R then quadratic)"  # fmt: skip
+    title = (f"Gaussian reference (log-std = log sigma, at initialization, {args.num_inits} initializations; "
+             "quadrature; MC z = (MC - exact) / SE, r = R then quadratic)")  # fmt: skip
     return tables + [table(title, ["sigma", *gaussian, "MC z"], rows)]
 
 
@@ -321,7 +336,8 @@ def write_plot(path: str, stats: dict, args: Args) -> bool:
         import matplotlib.pyplot as plt
     except ImportError:
         return False
-    panels = [("constant_init", "tr_var", "paper's setting (r = R): tr Var[g]"), ("quadratic_init", "snr", "quadratic r with baseline: SNR"),
+    panels = [("constant_init", "tr_var", "paper's setting (r = R): tr Var[g]"),
+              ("quadratic_init", "snr", "quadratic r with baseline: SNR"),
               (None, "tr_var", "gaussian reference: tr Var[g]")]  # fmt: skip
     gaussian = ("gaussian_constant", "gaussian_quadratic")
     figure, axes = plt.subplots(1, 3, figsize=(16, 4.8))
@@ -360,9 +376,10 @@ def run(args: Args) -> dict:
             for quantity, values in quantities.items():  # its statistics over the initializations
                 v = values.numpy()
                 median, q25, q75 = np.percentile(v, [50, 25, 75])
-                records.append(dict(setting=setting, head=head, num_bins=num_bins, sigma=sigma, quantity=quantity, n=v.size,
-                                    mean=float(v.mean()), std=float(v.std(ddof=1)), median=float(median), q25=float(q25),
-                                    q75=float(q75), min=float(v.min()), max=float(v.max()), values=v.tolist()))  # fmt: skip
+                spread = dict(mean=float(v.mean()), std=float(v.std(ddof=1)), median=float(median), q25=float(q25),
+                              q75=float(q75), min=float(v.min()), max=float(v.max()))  # fmt: skip
+                records.append(dict(setting=setting, head=head, num_bins=num_bins, sigma=sigma, quantity=quantity,
+                                    n=v.size, **spread, values=v.tolist()))  # fmt: skip
                 stats.setdefault((setting, head, num_bins, sigma), {})[quantity] = records[-1]
         case = f"K = {num_bins:2d}" if sigma is None else f"sigma = {sigma:g}"
         print(f"{head:>17} {case} measured ({time.time() - start:5.1f} s)", flush=True)
@@ -373,9 +390,10 @@ def run(args: Args) -> dict:
         f"{len(checks) - len(zs)} where every sample fell in one bin (the exact variance comes from bins of "
         "probability below 1 / samples)"
     )
-    summary = dict(command=" ".join(["python", os.path.basename(sys.argv[0]), *sys.argv[1:]]), args=dataclasses.asdict(args),
-                   measure_seconds=seconds, torch_version=torch.__version__, state=state.flatten().tolist(),
-                   records=records, monte_carlo_checks=checks)  # fmt: skip
+    command = " ".join(["python", os.path.basename(sys.argv[0]), *sys.argv[1:]])
+    summary = dict(command=command, args=dataclasses.asdict(args), measure_seconds=seconds,
+                   torch_version=torch.__version__, state=state.flatten().tolist(), records=records,
+                   monte_carlo_checks=checks)  # fmt: skip
     with open(os.path.join(args.output_dir, "results.json"), "w") as file:
         json.dump(summary, file, indent=1)
     with open(os.path.join(args.output_dir, "results.csv"), "w") as file:  # every record but its values
