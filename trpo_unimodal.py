@@ -114,9 +114,9 @@ class Args:
     """conjugate gradient iterations for the natural-gradient direction"""
     cg_damping: float = 0.1
     """damping added to the Fisher matrix: CG solves (F + damping I) x = g"""
-    fvp_subsample: int = 5
-    """the Fisher matrix is measured on every this-many-th sample of the rollout, as baselines'
-    trpo_mpi (5); 1: on the whole rollout"""
+    fvp_subsample: int = 1
+    """measure the Fisher matrix on every this-many-th sample of the rollout (1: all of them;
+    baselines' trpo_mpi: 5, about 1.1-1.2x as fast, and it lowered InvertedPendulum results here)"""
     line_search_shrink: float = 0.5
     """backtracking factor of the line search"""
     line_search_max_steps: int = 10

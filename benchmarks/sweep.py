@@ -56,8 +56,8 @@ class Cell:
     """environments stepped in one process; each takes 2048 / num_envs steps per update"""
     library_value_loss: bool = False
     """PPO with the library's value loss: no clipping, weight 0.5 on the squared error"""
-    fvp_subsample: int = 5
-    """TRPO's --fvp-subsample; the earlier TRPO records ran with the whole batch (1)"""
+    fvp_subsample: int = 1
+    """TRPO's --fvp-subsample (1, the default: the whole batch; 5: baselines' trpo_mpi)"""
 
     @property
     def label(self) -> str:
@@ -73,8 +73,8 @@ class Cell:
             name += ", library value loss"
         if self.script == "peer":
             name += " (library PPO)"
-        if self.script == "trpo" and self.fvp_subsample == 1:
-            name += ", whole-batch Fisher"
+        if self.script == "trpo" and self.fvp_subsample > 1:
+            name += f", Fisher on every {self.fvp_subsample}th sample"
         return name
 
     @property
@@ -84,7 +84,7 @@ class Cell:
         tau = "-learn-tau" if self.learn_tau else ""
         envs = f"__E{self.num_envs}" if self.num_envs > 1 else ""
         envs += "__mse" if self.library_value_loss else ""
-        envs += "__fvp1" if self.script == "trpo" and self.fvp_subsample == 1 else ""
+        envs += f"__fvp{self.fvp_subsample}" if self.script == "trpo" and self.fvp_subsample > 1 else ""
         return f"{self.script}__{self.env_id}__{self.policy}{variant}{tau}__K{self.num_bins}__{self.total_timesteps}{envs}__s{self.seed}"
 
     def command(self) -> list[str]:
@@ -106,7 +106,7 @@ class Cell:
             command += ["--num-envs", str(self.num_envs), "--num-steps", str(2048 // self.num_envs)]
         if self.library_value_loss:
             command += ["--no-clip-vloss", "--vf-coef", "1.0"]
-        if self.script == "trpo":
+        if self.script == "trpo" and self.fvp_subsample > 1:
             command += ["--fvp-subsample", str(self.fvp_subsample)]
         # a checkpoint every 10 iterations: a sweep stopped with Ctrl-C (or killed) continues
         # the run from its last checkpoint rather than from step 0 (with fresh episodes)
@@ -139,8 +139,8 @@ def grid() -> list[Cell]:
     # the released code's own Humanoid budget, with the defaults (README's long-run paragraph)
     for policy, variant in [("gaussian", "poisson"), ("unimodal", "poisson"), ("unimodal", "released")]:
         cells += [Cell("humanoid-3m", "ppo", "Humanoid-v4", policy, seed, 3_000_000, variant=variant) for seed in SEEDS]
-    # TRPO with the Fisher of the whole batch (the earlier rows) and of every fifth sample (baselines')
-    for script, fvp_subsample in (("trpo", 1), ("trpo", 5), ("acktr", 5)):
+    # TRPO with the Fisher of the whole batch (the default) and of every fifth sample (baselines')
+    for script, fvp_subsample in (("trpo", 1), ("trpo", 5), ("acktr", 1)):
         for policy in ("gaussian", "unimodal"):
             cells += [Cell("trpo-acktr", script, "Hopper-v4", policy, seed, 300_000, fvp_subsample=fvp_subsample)
                       for seed in SEEDS]  # fmt: skip

@@ -39,8 +39,8 @@ def test_grid_is_the_promised_one():
         and count("ppo-heads", env_id="Walker2d-v4") == 8 * 3
     )
     assert count("ppo-heads", variant="released", env_id="Hopper-v4") == 0
-    # TRPO with the whole-batch Fisher (the earlier records) and with baselines' fifth of the batch
-    assert count("trpo-acktr") == 3 * 2 * 3 and count("trpo-acktr", script="trpo", fvp_subsample=1) == 6
+    # TRPO with the whole-batch Fisher (the default) and with baselines' fifth of the batch
+    assert count("trpo-acktr") == 3 * 2 * 3 and count("trpo-acktr", script="trpo", fvp_subsample=5) == 6
     assert count("unimodal-variants") == 3 * 2 * 3 and count("unimodal-variants", learn_tau=True) == 9
     assert count("ppo-humanoid", total_timesteps=1_000_000, env_id="Humanoid-v4") == 6 * 3
     assert count("humanoid-3m", total_timesteps=3_000_000) == 3 * 3
@@ -141,9 +141,11 @@ def test_the_peer_and_library_value_loss_cells():
     assert mse.command()[start : start + 3] == ["--no-clip-vloss", "--vf-coef", "1.0"] and mse.run_id.endswith(
         "__mse__s4"
     )
-    whole = sweep.Cell("trpo-acktr", "trpo", "Hopper-v4", "gaussian", 1, 300_000, fvp_subsample=1)
-    assert whole.run_id == "trpo__Hopper-v4__gaussian__K11__300000__fvp1__s1"
-    assert whole.command()[whole.command().index("--fvp-subsample") + 1] == "1"
+    fifth = sweep.Cell("trpo-acktr", "trpo", "Hopper-v4", "gaussian", 1, 300_000, fvp_subsample=5)
+    assert fifth.run_id == "trpo__Hopper-v4__gaussian__K11__300000__fvp5__s1"
+    assert fifth.command()[fifth.command().index("--fvp-subsample") + 1] == "5"
+    whole = sweep.Cell("trpo-acktr", "trpo", "Hopper-v4", "gaussian", 1, 300_000)  # the default: the records' ids
+    assert whole.run_id == "trpo__Hopper-v4__gaussian__K11__300000__s1" and "--fvp-subsample" not in whole.command()
 
 
 def test_the_paper_metric_is_the_mean_of_the_last_20_evaluations():

@@ -340,8 +340,8 @@ def test_every_head_runs_a_tiny_budget_and_logs(case, tmp_path):
     missing = (TRPO_TAGS | HEAD_TAGS[policy]) - scalars.keys()
     assert not missing, missing
     assert [step for step, _ in scalars["trpo/kl"]] == [64, 128]
-    # what the line search accepts: with the Fisher of a fifth of the batch, the full step's KL
-    # on the whole batch is max_kl only in expectation
+    # what the line search accepts (the quadratic model puts the full step's KL at max_kl; the
+    # measured KL may exceed it, by the model's error or with --fvp-subsample by the sample's)
     accepted_kl = summary["args"]["max_kl"] * summary["args"]["line_search_kl_factor"]
     assert all(kl <= accepted_kl * (1 + 1e-6) for _, kl in scalars["trpo/kl"])
     assert all(1 <= steps <= 10 for _, steps in scalars["trpo/line_search_steps"])
