@@ -32,7 +32,7 @@ lr * 1.5 when it is below target_kl / 2 (kept in [1e-8, 1]). The critic is basel
 function: each update takes --value-iterations steps of the same kind on the squared error,
 each after a fresh Fisher pass (its Fisher is the Gauss-Newton matrix), the first 50 plain SGD.
 The settings are those of OpenAI baselines' acktr_cont.py and value_functions.py, except three
-defaults, chosen by measurement (README): 1000 steps per update, kl_clip 0.02 and target_kl 0.02.
+defaults, chosen by measurement (docs/algorithms.md): 1000 steps per update, kl_clip 0.02 and target_kl 0.02.
 
 Usage:
     python acktr_unimodal.py --env-id Hopper-v4 --num-bins 11

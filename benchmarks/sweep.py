@@ -136,7 +136,7 @@ def grid() -> list[Cell]:
         cells += [
             Cell("ppo-humanoid", "ppo", "Humanoid-v4", policy, seed, 1_000_000, variant=variant) for seed in SEEDS
         ]
-    # the released code's own Humanoid budget, with the defaults (README's long-run paragraph)
+    # the released code's own Humanoid budget, with the defaults (reading.md's 3M paragraph)
     for policy, variant in [("gaussian", "poisson"), ("unimodal", "poisson"), ("unimodal", "released")]:
         cells += [Cell("humanoid-3m", "ppo", "Humanoid-v4", policy, seed, 3_000_000, variant=variant) for seed in SEEDS]
     # TRPO with the Fisher of the whole batch (the default) and of every fifth sample (baselines')
