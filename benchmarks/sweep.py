@@ -36,6 +36,7 @@ BENCHMARKS = ROOT / "benchmarks"
 RECORDS = BENCHMARKS / "records"
 RUNS = BENCHMARKS / "runs"  # full run folders (TensorBoard logs); not committed
 SEEDS = (1, 2, 3)
+DISCRETE_HEADS = ("gibbs", "ordinal", "unimodal", "discrete-gaussian")  # the heads that take --num-bins
 
 
 @dataclass(frozen=True)
@@ -94,7 +95,7 @@ class Cell:
         command = [sys.executable, str(ROOT / f"{self.script}_unimodal.py"), "--env-id", self.env_id]
         command += ["--policy", self.policy, "--seed", str(self.seed), "--total-timesteps", str(self.total_timesteps)]
         command += ["--output-dir", str(RUNS), "--run-name", self.run_id, "--torch-threads", "1"]
-        if self.policy in ("gibbs", "ordinal", "unimodal", "discrete-gaussian"):
+        if self.policy in DISCRETE_HEADS:
             command += ["--num-bins", str(self.num_bins)]
         if self.policy == "unimodal":
             command += ["--unimodal-variant", self.variant]
@@ -401,7 +402,7 @@ def aggregate(cells: list[Cell]) -> None:
             rate = f"{np.mean(speed):.0f}" if speed else "-"
             last = [record["episodic_return"][-1][1] for record in done if record["episodic_return"]]
             training = f"{np.mean(last):.0f}" if last else "-"
-            k = num_bins if label.split()[0] in ("gibbs", "ordinal", "unimodal", "discrete-gaussian") else "-"
+            k = num_bins if label.split()[0] in DISCRETE_HEADS else "-"
             code = ", ".join(sorted({record.get("commit", "earlier") for record in done})) or "-"
             lines.append(
                 f"| {script} | {env_id} | {label} | {k} | {steps:,} | {len(done)}/{len(row_cells)} | {result} | {per_seed} | {paper_metric} | {training} | {rate} | {code} |"
