@@ -106,6 +106,11 @@ class Args:
 QUICK = dict(num_inits=8, num_bins=(3, 11, 51), train_steps=(30,), sigmas=(1.0, 0.1, 0.01), mc_inits=1, mc_samples=4000)
 
 
+# A Monte-Carlo check with fewer samples than this outside the modal bin has no z: its variance then comes
+# from bins too rare to be sampled, and one or two off-mode samples give an estimate and a standard error
+# that are both about |g|^2 / n, whatever the exact value (z near -1, or far below when the unseen bins hold it).
+MIN_OFF_MODE = 30
+
 PARAMETER_GROUPS = ("output", "torso")  # the head's Linear (and log-std), and the torso
 
 
@@ -184,7 +189,8 @@ def monte_carlo(actor, state, coefficient, seed, num_samples, batch_size=1, acti
     the head's own dist.sample(), g = coefficient(a) grad log pi(a) (coefficient: r(a) - b) by
     ordinary backward passes; for the gaussian, whose single estimates are heavy-tailed, of
     minibatch means G_m (Var G = Var g / batch_size, near normal: a well calibrated standard error).
-    Returns sum |g - mean g|^2 / (n - 1) and its standard error sd(|g - mean g|^2) / sqrt(n)."""
+    Returns sum |g - mean g|^2 / (n - 1), its standard error sd(|g - mean g|^2) / sqrt(n), and how many
+    samples fell outside the most sampled bin (a discrete head's; for the gaussian, all of them)."""
     torch.manual_seed(seed)
     parameters = list(actor.parameters())
 
@@ -195,7 +201,7 @@ def monte_carlo(actor, state, coefficient, seed, num_samples, batch_size=1, acti
         with torch.no_grad():
             bins, counts = torch.unique(actor(state).sample((num_samples,)), return_counts=True)
         if len(bins) == 1:  # every sample in one bin: no spread seen (rounding would leave ~1e-44)
-            return 0.0, 0.0
+            return 0.0, 0.0, 0
         rows = [coefficient(actions[b]) * gradient(actor(state).log_prob(b.view(1, 1, 1)).sum()) for b in bins]
     else:
         rows = []
@@ -210,7 +216,8 @@ def monte_carlo(actor, state, coefficient, seed, num_samples, batch_size=1, acti
     deviations = ((estimates - (counts[:, None] * estimates).sum(0) / n) ** 2).sum(1)
     variance = (counts * deviations).sum() / (n - 1)
     spread = ((counts * (deviations - (counts * deviations).sum() / n) ** 2).sum() / (n - 1)).sqrt()
-    return batch_size * variance.item(), batch_size * (spread / n.sqrt()).item()
+    off_mode = int(n - counts.max()) if actions is not None else num_samples
+    return batch_size * variance.item(), batch_size * (spread / n.sqrt()).item(), off_mode
 
 
 def study(label: str, args: Args, state: torch.Tensor, num_bins: int | None, sigma: float | None) -> tuple[dict, list]:
@@ -256,11 +263,12 @@ def study(label: str, args: Args, state: torch.Tensor, num_bins: int | None, sig
         constant = lambda a: torch.full_like(a, args.constant_reward)  # noqa: E731
         coefficients = (constant, lambda a: reward(a) - baseline)  # noqa: B023
         for setting, coefficient in zip(settings, coefficients, strict=True):
-            estimate, error = monte_carlo(actors[index], state, coefficient, seed, args.mc_samples, batch_size, bins)
+            estimate, error, off_mode = monte_carlo(actors[index], state, coefficient, seed, args.mc_samples,
+                                                    batch_size, bins)  # fmt: skip
             exact = float(results[setting]["tr_var"][index])
-            z = (estimate - exact) / error if error > 0 else None
+            z = (estimate - exact) / error if off_mode >= MIN_OFF_MODE else None
             checks.append(dict(setting=setting, head=label, num_bins=num_bins, sigma=sigma, init=index, exact=exact,
-                               monte_carlo=estimate, standard_error=error, z=z))  # fmt: skip
+                               monte_carlo=estimate, standard_error=error, off_mode_samples=off_mode, z=z))  # fmt: skip
     if discrete:
         # Exact gradient ascent on J = sum_j p_j r(a_j); one Adam on the stacked parameters is N independent
         # Adams, since Adam acts elementwise and the sum of the N objectives separates.
@@ -318,7 +326,7 @@ def make_tables(stats: dict, checks: list[dict], args: Args) -> list[str]:
         rows = [[str(k)] + [cell.format(**stats[(setting, h, k, None)]) for h in heads] for k in args.num_bins]
         tables.append(table(title, ["K", *heads], rows))
     if args.mc_inits:
-        rows = [[str(k)] + [z_scores("all one bin", head=h, num_bins=k) for h in heads] for k in args.num_bins]
+        rows = [[str(k)] + [z_scores("too few off the mode", head=h, num_bins=k) for h in heads] for k in args.num_bins]
         title = (f"Monte-Carlo check: (MC - exact) / SE, r = R then quadratic, for the first {args.mc_inits} "
                  f"initialization(s), {args.mc_samples} samples each")  # fmt: skip
         tables.insert(3, table(title, ["K", *heads], rows))
@@ -387,8 +395,8 @@ def run(args: Args) -> dict:
     print("\n" + "\n\n".join(make_tables(stats, checks, args)) + "\n")
     print(
         f"Monte-Carlo checks: {len(zs)} with spread, largest |z| = {max(zs, default=0.0):.2f}; "
-        f"{len(checks) - len(zs)} where every sample fell in one bin (the exact variance comes from bins of "
-        "probability below 1 / samples)"
+        f"{len(checks) - len(zs)} with fewer than {MIN_OFF_MODE} samples outside the modal bin (the exact variance "
+        f"comes from bins of probability below {MIN_OFF_MODE} / samples)"
     )
     command = " ".join(["python", os.path.basename(sys.argv[0]), *sys.argv[1:]])
     summary = dict(command=command, args=dataclasses.asdict(args), measure_seconds=seconds,

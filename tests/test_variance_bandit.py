@@ -89,6 +89,16 @@ def test_exact_variance_matches_monte_carlo(head, num_bins):
         assert check["standard_error"] < 0.1 * check["exact"], check  # a check that can fail
 
 
+def test_a_check_with_too_few_samples_off_the_mode_has_no_z():
+    """K = 31, unimodal-released, the paper's network: its mode holds nearly all the mass, and the
+    exact variance sits in bins that 20,000 samples meet once or never (a z of -237 before)."""
+    args = dataclasses.replace(vb.Args(), heads=("unimodal-released",), num_inits=2, train_steps=())
+    _, checks = vb.study("unimodal-released", args, fixed_state(args), 31, None)
+    assert any(check["off_mode_samples"] < vb.MIN_OFF_MODE for check in checks)
+    for check in checks:
+        assert (check["z"] is None) == (check["off_mode_samples"] < vb.MIN_OFF_MODE), check
+
+
 def test_gaussian_exact_variance_matches_monte_carlo():
     for sigma in (1.0, 0.1):
         _, checks = vb.study("gaussian", SMALL, fixed_state(SMALL), None, sigma)
