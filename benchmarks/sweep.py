@@ -280,6 +280,7 @@ def run_cell(cell: Cell) -> str:
         "end_bin_mode_share": learning_curve(scalars, "head/end_bin_mode_share"),
         "modal_mass": learning_curve(scalars, "head/modal_mass"),
         "tau": learning_curve(scalars, "head/tau"),
+        "std": learning_curve(scalars, "head/std"),  # the gaussian heads' width, continuous or discretized
         # the paper's metric is the mean of the last 20 evaluations: kept as logged, not binned
         "last_evaluations": [event.value for event in scalars.get("eval/episodic_return", [])[-20:]],
         "final_head": final_scalars(scalars),

@@ -95,6 +95,7 @@ def test_a_run_leaves_a_record_and_is_then_skipped(sandbox, monkeypatch):
     assert record["run_id"] == cell.run_id and record["cell"]["seed"] == 1
     assert record["final_eval_mean"] > 0 and record["steps_per_second"] > 0
     assert record["episodic_return"] and record["modal_mass"], "no learning curve in the record"
+    assert record["tau"] and record["std"] == []  # head/tau logged; head/std is the gaussian heads'
     assert "commit" in record  # the code it ran (empty outside a git checkout)
     assert 0 < record["final_head"]["head/modal_mass"] <= 1 and record["final_head"]["head/tau"] == 2.5
     assert (sandbox / "runs" / cell.run_id / "checkpoint.pt").exists()
