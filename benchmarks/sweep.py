@@ -483,6 +483,13 @@ python benchmarks/sweep.py --groups {selection} --run-index $SLURM_ARRAY_TASK_ID
     print(f"wrote {path}: {len(cells)} array tasks; submit with: sbatch {path}")
 
 
+def run_order(cells: list[Cell], groups: list[str]) -> list[Cell]:
+    """The order in which a sweep starts its runs: group by group as --groups lists them (short
+    groups first finish first, a long one does not hold them back), and within a group seed-major,
+    so that a group cut short has one seed of every cell before a second of any."""
+    return sorted(cells, key=lambda cell: (groups.index(cell.group), cell.seed))
+
+
 def main() -> None:
     args = tyro.cli(Args)
     unknown = set(args.groups) - {cell.group for cell in grid()}
@@ -503,10 +510,7 @@ def main() -> None:
         return
     if not args.aggregate_only:
         unique = {cell.run_id: cell for cell in cells}  # a run shared by two groups runs once
-        # seed-major order: a sweep cut short has one seed of every cell before a second of any
-        missing = sorted(
-            (cell for cell in unique.values() if not record_path(cell).exists()), key=lambda cell: cell.seed
-        )
+        missing = run_order([cell for cell in unique.values() if not record_path(cell).exists()], args.groups)
         todo = missing[: args.max_runs]
         recorded = len(unique) - len(missing)
         print(f"{recorded} of {len(unique)} runs recorded; starting {len(todo)} with {args.workers} workers")

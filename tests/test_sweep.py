@@ -155,3 +155,13 @@ def test_the_paper_metric_is_the_mean_of_the_last_20_evaluations():
     short = {"eval_return": [(step, float(step)) for step in range(30)]}  # fewer than 100: as logged
     assert sweep.last_evaluations_mean(short) == np.mean(range(10, 30))
     assert sweep.last_evaluations_mean({"eval_return": [(step, 1.0) for step in range(100)]}) is None  # binned
+
+
+def test_runs_start_group_by_group_and_seed_major_within_a_group():
+    cells = [cell for cell in sweep.grid() if cell.group in ("trpo-acktr", "humanoidstandup")]
+    order = sweep.run_order(cells, ["humanoidstandup", "trpo-acktr"])
+    groups = [cell.group for cell in order]
+    assert groups == sorted(groups, key=["humanoidstandup", "trpo-acktr"].index)
+    for group in ("humanoidstandup", "trpo-acktr"):
+        seeds = [cell.seed for cell in order if cell.group == group]
+        assert seeds == sorted(seeds) and len(set(seeds)) == 3
