@@ -106,9 +106,8 @@ class Args:
 QUICK = dict(num_inits=8, num_bins=(3, 11, 51), train_steps=(30,), sigmas=(1.0, 0.1, 0.01), mc_inits=1, mc_samples=4000)
 
 
-# A Monte-Carlo check with fewer samples than this outside the modal bin has no z: its variance then comes
-# from bins too rare to be sampled, and one or two off-mode samples give an estimate and a standard error
-# that are both about |g|^2 / n, whatever the exact value (z near -1, or far below when the unseen bins hold it).
+# A Monte-Carlo check with fewer samples than this outside the modal bin has no z: its variance sits in bins too
+# rare to sample, and a few off-mode samples give an estimate and a standard error both near |g|^2 / n.
 MIN_OFF_MODE = 30
 
 PARAMETER_GROUPS = ("output", "torso")  # the head's Linear (and log-std), and the torso
@@ -200,8 +199,6 @@ def monte_carlo(actor, state, coefficient, seed, num_samples, batch_size=1, acti
     if actions is not None:  # a discrete head (actions: its bins'): a bin drawn twice has the same gradient
         with torch.no_grad():
             bins, counts = torch.unique(actor(state).sample((num_samples,)), return_counts=True)
-        if len(bins) == 1:  # every sample in one bin: no spread seen (rounding would leave ~1e-44)
-            return 0.0, 0.0, 0
         rows = [coefficient(actions[b]) * gradient(actor(state).log_prob(b.view(1, 1, 1)).sum()) for b in bins]
     else:
         rows = []
