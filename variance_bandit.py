@@ -391,7 +391,7 @@ def run(args: Args) -> dict:
     seconds, zs = time.time() - start, [abs(check["z"]) for check in checks if check["z"] is not None]
     print("\n" + "\n\n".join(make_tables(stats, checks, args)) + "\n")
     print(
-        f"Monte-Carlo checks: {len(zs)} with spread, largest |z| = {max(zs, default=0.0):.2f}; "
+        f"Monte-Carlo checks: {len(zs)} with a z, largest |z| = {max(zs, default=0.0):.2f}; "
         f"{len(checks) - len(zs)} with fewer than {MIN_OFF_MODE} samples outside the modal bin (the exact variance "
         f"comes from bins of probability below {MIN_OFF_MODE} / samples)"
     )
