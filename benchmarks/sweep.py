@@ -459,7 +459,7 @@ def plot_curves(cells: list[Cell], records: dict) -> None:
                     axis.fill_between(grid_steps, mean - spread, mean + spread, alpha=0.2)
                 axis.set_xlabel("environment steps")
                 axis.set_ylabel(ylabel)
-                axis.set_title(f"{group}: {env_id} (mean +- sample std over seeds)")
+                axis.set_title(f"{group}: {env_id} (mean +- sample std over seeds)", fontsize=10)
                 axis.legend(fontsize=8)
                 figure.tight_layout()
                 figure.savefig(BENCHMARKS / f"{prefix}_{group}_{env_id}.png", dpi=100)
