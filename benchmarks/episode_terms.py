@@ -1,0 +1,83 @@
+"""What a trained policy's return is made of: for each checkpoint, its final evaluation replayed
+(the same episode seeds, deterministic actions, the saved normalization statistics), with each
+episode's length and the sum of every reward term the MuJoCo environment reports (the
+`reward_*` entries of its info: forward progress, control cost, the bonus for staying alive).
+
+A return alone does not say whether a policy walks, stands still or falls. Ant-v4 pays 1 for
+every step its torso stays in the healthy height range and charges 0.5 |a|^2 for control, so an
+ant that stands still with small actions for 1000 steps scores near 1000 without moving.
+
+The return column equals the run's recorded final evaluation (`final_eval_mean` in its record)
+when the checkpoint is the run's last.
+
+Usage:
+    python benchmarks/episode_terms.py benchmarks/runs/ppo__Ant-v4__*/checkpoint.pt
+"""
+
+import sys
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import tyro
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import acktr_unimodal  # noqa: E402
+import ppo_unimodal  # noqa: E402
+import trpo_unimodal  # noqa: E402
+
+SCRIPTS = {script.ALGORITHM: script for script in (ppo_unimodal, trpo_unimodal, acktr_unimodal)}
+
+
+@dataclass
+class Args:
+    checkpoints: tyro.conf.Positional[list[str]]
+    """checkpoint.pt files written by any of the three training scripts"""
+    episodes: int = 10
+    """episodes per checkpoint (the training scripts' final evaluation has 10)"""
+
+
+def episode_terms(path: str, episodes: int) -> tuple[str, list[dict[str, float]]]:
+    """A label for the checkpoint and, per episode, its return, length and summed reward terms."""
+    try:  # our own pickled file: load only checkpoints you trust
+        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+        script = SCRIPTS[checkpoint["algorithm"]]
+    except Exception:  # noqa: BLE001 - a missing, unreadable or foreign file gets the same line
+        raise SystemExit(f"error: cannot read {path!r} as a checkpoint of a training script") from None
+    saved = script.Args(**checkpoint["args"])
+    env = script.make_env(saved.env_id)
+    agent = script.Agent(env.observation_space.shape[0], env.action_space.shape[0], saved)
+    normalizer = script.Normalizer(env.observation_space.shape[0], saved.num_envs, saved.gamma)
+    script.restore(checkpoint, agent, normalizer)
+    rows = []
+    for episode in range(episodes):  # the episodes of the scripts' evaluate(), term by term
+        (obs, _), done, row = env.reset(seed=saved.seed + 10_000 + episode), False, defaultdict(float)
+        while not done:
+            obs_tensor = torch.as_tensor(normalizer.observation(obs[None], update=False))
+            with torch.no_grad():
+                action = agent.deterministic_action(obs_tensor)[0].numpy()
+            obs, reward, terminated, truncated, info = env.step(action)
+            row["return"] += float(reward)
+            row["length"] += 1
+            for term, value in info.items():
+                if term.startswith("reward_"):
+                    row[term.removeprefix("reward_")] += float(value)
+            done = terminated or truncated
+        rows.append(dict(row))
+    label = f"{checkpoint['algorithm']} {saved.env_id} {saved.policy} s{saved.seed} at {checkpoint['global_step']}"
+    return label, rows
+
+
+def main(args: Args) -> None:
+    for path in args.checkpoints:
+        label, rows = episode_terms(path, args.episodes)
+        means = {term: np.mean([row[term] for row in rows]) for term in rows[0]}
+        print(f"{label}: " + ", ".join(f"{term} {value:.1f}" for term, value in means.items())
+              + f" (mean of {len(rows)} episodes; shortest {min(row['length'] for row in rows):.0f})")  # fmt: skip
+
+
+if __name__ == "__main__":
+    torch.set_num_threads(1)
+    main(tyro.cli(Args))

@@ -1,0 +1,33 @@
+"""benchmarks/episode_terms.py: a checkpoint's final evaluation replayed, term by term."""
+
+import importlib.util
+
+import numpy as np
+import pytest
+from conftest import ROOT, run_script, train_in_process
+
+import trpo_unimodal as trpo
+
+spec = importlib.util.spec_from_file_location("episode_terms", ROOT / "benchmarks" / "episode_terms.py")
+episode_terms = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(episode_terms)
+
+# 2 iterations of 64 steps; a final evaluation of 2 episodes, saved at the end
+TINY = dict(env_id="Ant-v4", num_steps=64, total_timesteps=128, eval_every=0, final_eval_episodes=2, save_model=True)
+
+
+def test_the_replay_is_the_final_evaluation_and_its_terms_add_up(tmp_path):
+    summary = train_in_process(trpo, tmp_path, policy="unimodal", **TINY)
+    label, rows = episode_terms.episode_terms(str(tmp_path / "run" / "checkpoint.pt"), episodes=2)
+    assert label == "trpo Ant-v4 unimodal s1 at 128"
+    assert np.mean([row["return"] for row in rows]) == pytest.approx(summary["final_eval_mean"], abs=1e-9)
+    for row in rows:  # Ant-v4's reward: forward progress + control cost + the alive bonus, nothing else
+        assert set(row) == {"return", "length", "forward", "ctrl", "survive"}
+        assert row["forward"] + row["ctrl"] + row["survive"] == pytest.approx(row["return"], rel=1e-9, abs=1e-9)
+        assert row["survive"] == row["length"]  # 1 per step alive
+
+
+def test_a_file_that_is_not_a_checkpoint_is_one_line(tmp_path):
+    (tmp_path / "notes.pt").write_bytes(b"not a checkpoint")
+    result = run_script("benchmarks/episode_terms.py", str(tmp_path / "notes.pt"), check=False)
+    assert result.returncode != 0 and result.stderr.strip().splitlines()[-1].startswith("error: ")
