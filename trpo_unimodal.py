@@ -762,17 +762,25 @@ def line_search(
     and whose surrogate improves. objective_and_kl() evaluates (surrogate, KL) at the current
     parameters. If no step qualifies, the old parameters are restored bit-exactly from a
     saved copy (quadratic models of the KL can be far off, so the bound is measured, not
-    predicted)."""
+    predicted). Each step is copied into the parameters' own memory: nn.utils.vector_to_parameters
+    would leave them as views of one vector, at offsets whose alignment a reloaded agent does not
+    share, and matrix products can then differ in the last bit between the run and its checkpoint."""
     old_vector = nn.utils.parameters_to_vector(parameters).detach().clone()
+    sizes = [parameter.numel() for parameter in parameters]
+
+    def write(vector: torch.Tensor) -> None:
+        for parameter, chunk in zip(parameters, vector.split(sizes), strict=True):
+            parameter.copy_(chunk.view_as(parameter))
+
     with torch.no_grad():
         old_objective, _ = objective_and_kl()
         for step in range(1, max_steps + 1):
-            nn.utils.vector_to_parameters(old_vector + shrink ** (step - 1) * full_step, parameters)
+            write(old_vector + shrink ** (step - 1) * full_step)
             objective, kl = objective_and_kl()
             improvement = objective - old_objective
             if math.isfinite(objective) and math.isfinite(kl) and kl <= max_kl and improvement > 0:
                 return LineSearchResult(True, step, improvement, kl)
-        nn.utils.vector_to_parameters(old_vector.clone(), parameters)
+        write(old_vector)
     return LineSearchResult(False, max_steps, 0.0, 0.0)
 
 

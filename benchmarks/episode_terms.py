@@ -8,11 +8,13 @@ every step its torso stays in the healthy height range and charges 0.5 |a|^2 for
 ant that stands still with small actions for 1000 steps scores near 1000 without moving.
 
 The return column equals the run's recorded final evaluation (`final_eval_mean` in its record)
-when the checkpoint is the run's last, up to floating point: TRPO's line search leaves the policy's
-weights as views of one vector, a reloaded agent has them in fresh memory, and the matrix products
-can then differ in the last bit. A continuous head's action carries that bit into the simulator,
-and on Humanoid it grows into another episode (TRPO Humanoid-v4 gaussian seed 1: 2884.0 recorded,
-2444.2 replayed; the same weights put back into one vector give 2884.0 again).
+when the checkpoint is the run's last. One exception: TRPO checkpoints from before commit
+"TRPO: the line search writes each step into the parameters in place". Until then the line search
+left the policy's weights as views of one vector, a reloaded agent had them in fresh memory, and
+the matrix products could differ in the last bit. A continuous head's action carries that bit into
+the simulator, and on Humanoid it grows into another episode (TRPO Humanoid-v4 gaussian seed 1 of
+the trpo-humanoid group: 2884.0 recorded, 2444.2 replayed; the same weights put back into one
+vector give 2884.0 again).
 
 Usage:
     python benchmarks/episode_terms.py benchmarks/runs/ppo__Ant-v4__*/checkpoint.pt

@@ -270,9 +270,11 @@ def assert_bit_identical(agent: trpo.Agent, before: dict[str, torch.Tensor]) -> 
 @pytest.mark.parametrize("policy", ["gaussian", "unimodal"])
 def test_line_search_accepts_a_valid_step(policy):
     agent, parameters, step, measure, max_kl = line_search_problem(policy)
-    before = snapshot(agent)
+    before, memory = snapshot(agent), [parameter.data_ptr() for parameter in parameters]
     result = trpo.line_search(parameters, step, measure, max_kl)
     assert result.accepted and 1 <= result.steps <= 10
+    # written in place: each parameter keeps its own memory, as a reloaded agent has it
+    assert [parameter.data_ptr() for parameter in parameters] == memory
     assert 0 < result.kl <= max_kl and result.improvement > 0
     surrogate_now, kl_now = measure()
     assert kl_now == pytest.approx(result.kl) and kl_now <= max_kl
