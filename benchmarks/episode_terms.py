@@ -16,8 +16,12 @@ the simulator, and on Humanoid it grows into another episode (TRPO Humanoid-v4 g
 the trpo-humanoid group: 2884.0 recorded, 2444.2 replayed; the same weights put back into one
 vector give 2884.0 again).
 
+With --sampled the same episodes are played with actions drawn from the policy, as in training.
+The training return (`episodic_return` in a record) is that stochastic policy's; the evaluations
+are of its mean or modal bin, and the two can differ by more than the seeds do.
+
 Usage:
-    python benchmarks/episode_terms.py benchmarks/runs/ppo__Ant-v4__*/checkpoint.pt
+    python benchmarks/episode_terms.py benchmarks/runs/ppo__Ant-v4__*/checkpoint.pt [--sampled]
 """
 
 import sys
@@ -43,9 +47,12 @@ class Args:
     """checkpoint.pt files written by any of the three training scripts"""
     episodes: int = 10
     """episodes per checkpoint (the training scripts' final evaluation has 10)"""
+    sampled: bool = False
+    """sample each action from the policy, as the training rollouts do, instead of taking the
+    deterministic one (the evaluations' mean or modal bin); seeded per episode"""
 
 
-def episode_terms(path: str, episodes: int) -> tuple[str, list[dict[str, float]]]:
+def episode_terms(path: str, episodes: int, sampled: bool = False) -> tuple[str, list[dict[str, float]]]:
     """A label for the checkpoint and, per episode, its return, length and summed reward terms."""
     try:  # our own pickled file: load only checkpoints you trust
         checkpoint = torch.load(path, map_location="cpu", weights_only=False)
@@ -60,10 +67,13 @@ def episode_terms(path: str, episodes: int) -> tuple[str, list[dict[str, float]]
     rows = []
     for episode in range(episodes):  # the episodes of the scripts' evaluate(), term by term
         (obs, _), done, row = env.reset(seed=saved.seed + 10_000 + episode), False, defaultdict(float)
+        torch.manual_seed(saved.seed + 10_000 + episode)
         while not done:
             obs_tensor = torch.as_tensor(normalizer.observation(obs[None], update=False))
             with torch.no_grad():
-                action = agent.deterministic_action(obs_tensor)[0].numpy()
+                dist = agent.distribution(obs_tensor)
+                sample = dist.sample() if sampled else agent.head.deterministic(dist)
+                action = agent.head.to_unit_action(sample)[0].numpy()
             obs, reward, terminated, truncated, info = env.step(action)
             row["return"] += float(reward)
             row["length"] += 1
@@ -73,12 +83,13 @@ def episode_terms(path: str, episodes: int) -> tuple[str, list[dict[str, float]]
             done = terminated or truncated
         rows.append(dict(row))
     label = f"{checkpoint['algorithm']} {saved.env_id} {saved.policy} s{saved.seed} at {checkpoint['global_step']}"
+    label += " (sampled actions)" if sampled else ""
     return label, rows
 
 
 def main(args: Args) -> None:
     for path in args.checkpoints:
-        label, rows = episode_terms(path, args.episodes)
+        label, rows = episode_terms(path, args.episodes, args.sampled)
         means = {term: np.mean([row[term] for row in rows]) for term in rows[0]}
         print(f"{label}: " + ", ".join(f"{term} {value:.1f}" for term, value in means.items())
               + f" (mean of {len(rows)} episodes; shortest {min(row['length'] for row in rows):.0f})")  # fmt: skip

@@ -31,3 +31,12 @@ def test_a_file_that_is_not_a_checkpoint_is_one_line(tmp_path):
     (tmp_path / "notes.pt").write_bytes(b"not a checkpoint")
     result = run_script("benchmarks/episode_terms.py", str(tmp_path / "notes.pt"), check=False)
     assert result.returncode != 0 and result.stderr.strip().splitlines()[-1].startswith("error: ")
+
+
+def test_sampled_actions_replay_the_same_episodes_each_time_and_differ_from_the_modal_ones(tmp_path):
+    train_in_process(trpo, tmp_path, policy="unimodal", **TINY)
+    path = str(tmp_path / "run" / "checkpoint.pt")
+    label, sampled = episode_terms.episode_terms(path, episodes=2, sampled=True)
+    assert label == "trpo Ant-v4 unimodal s1 at 128 (sampled actions)"
+    assert episode_terms.episode_terms(path, episodes=2, sampled=True)[1] == sampled  # seeded per episode
+    assert episode_terms.episode_terms(path, episodes=2)[1] != sampled
