@@ -5,13 +5,17 @@ and a down-sampled learning curve), which is meant to be committed: the sweep sk
 whose record exists, so it resumes from what is committed, on any machine, and RESULTS.md is
 regenerated from the records alone. Runs write a checkpoint every 10 iterations: after a
 Ctrl-C (or a kill) the next sweep continues an unfinished run from its checkpoint, when its
-run folder (benchmarks/runs/, not committed) is still there.
+run folder (benchmarks/runs/, not committed) is still there. To continue on another machine,
+stop the sweep, pack the unfinished run folders (--pack-unfinished: benchmarks/unfinished/, one
+.tar.gz each, meant to be committed) and commit them: a sweep there unpacks a run's folder before
+it continues the run, and a later pack drops the packs of runs recorded since.
 
 Usage:
     python benchmarks/sweep.py --workers 2                 # run what is missing, then aggregate
     python benchmarks/sweep.py --groups ppo-heads --workers 2
     python benchmarks/sweep.py --list-runs                    # show the grid and what is done
     python benchmarks/sweep.py --aggregate-only            # rewrite RESULTS.md (and plots)
+    python benchmarks/sweep.py --pack-unfinished           # carry unfinished runs to another machine
     python benchmarks/sweep.py --slurm sweep.sbatch        # the same grid as a SLURM array
 """
 
@@ -23,6 +27,7 @@ import os
 import platform
 import subprocess
 import sys
+import tarfile
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -35,6 +40,7 @@ ROOT = Path(__file__).resolve().parent.parent
 BENCHMARKS = ROOT / "benchmarks"
 RECORDS = BENCHMARKS / "records"
 RUNS = BENCHMARKS / "runs"  # full run folders (TensorBoard logs); not committed
+UNFINISHED = BENCHMARKS / "unfinished"  # packed run folders of unfinished runs; committed
 SEEDS = (1, 2, 3)
 DISCRETE_HEADS = ("gibbs", "ordinal", "unimodal", "discrete-gaussian")  # the heads that take --num-bins
 
@@ -210,6 +216,9 @@ class Args:
     """internal (SLURM array task): run the cell with this index of the selected groups"""
     max_runs: int | None = None
     """stop starting new runs after this many (for a sweep spread over several sessions)"""
+    pack_unfinished: bool = False
+    """only pack the folder of every unfinished run that has a checkpoint into benchmarks/unfinished/
+    (stop the sweep first: its runs save a checkpoint as they stop) and drop the packs of recorded runs"""
 
 
 def record_path(cell: Cell) -> Path:
@@ -248,10 +257,42 @@ def final_scalars(scalars: dict[str, list], prefix: str = "head/") -> dict[str, 
     return {tag: float(events[-1].value) for tag, events in scalars.items() if tag.startswith(prefix)}
 
 
+def pack_path(cell: Cell) -> Path:
+    return UNFINISHED / f"{cell.run_id}.tar.gz"
+
+
+def pack_unfinished(cells: list[Cell]) -> None:
+    """Each unfinished run's folder (checkpoint and TensorBoard logs) as one .tar.gz to commit, so
+    that a sweep on another machine continues the run; a recorded run's pack is dropped."""
+    for cell in {cell.run_id: cell for cell in cells}.values():
+        run_dir, pack = RUNS / cell.run_id, pack_path(cell)
+        if record_path(cell).exists():
+            if pack.exists():
+                pack.unlink()
+                print(f"dropped {pack.relative_to(BENCHMARKS)} ({cell.run_id} is recorded)")
+        elif (run_dir / "checkpoint.pt").exists():
+            UNFINISHED.mkdir(parents=True, exist_ok=True)
+            temporary = pack.with_suffix(".tmp")
+            with tarfile.open(temporary, "w:gz") as archive:
+                archive.add(run_dir, arcname=cell.run_id)
+            os.replace(temporary, pack)
+            print(f"packed {pack.relative_to(BENCHMARKS)} ({pack.stat().st_size / 2**20:.1f} MiB)")
+
+
+def unpack_unfinished(cell: Cell) -> None:
+    """A run packed on another machine: its folder, unpacked where the run continues from it. A
+    checkpoint already here is this machine's own and at least as recent: it is kept."""
+    if pack_path(cell).exists() and not (RUNS / cell.run_id / "checkpoint.pt").exists():
+        RUNS.mkdir(parents=True, exist_ok=True)
+        with tarfile.open(pack_path(cell)) as archive:
+            archive.extractall(RUNS, filter="data")
+
+
 def run_cell(cell: Cell) -> str:
     if record_path(cell).exists():
         return f"skip {cell.run_id} (recorded)"
     start = time.time()
+    unpack_unfinished(cell)
     log = RUNS / f"{cell.run_id}.log"
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "w") as output:
@@ -504,6 +545,9 @@ def main() -> None:
         return
     if args.slurm:
         write_slurm(args.slurm, cells, args.groups)
+        return
+    if args.pack_unfinished:
+        pack_unfinished(cells)
         return
     if args.run_index is not None:
         print(run_cell(cells[args.run_index]))  # a run shared by two groups is skipped the second time

@@ -2,6 +2,8 @@
 
 import importlib.util
 import json
+import shutil
+import subprocess
 import sys
 from dataclasses import replace
 
@@ -21,6 +23,7 @@ def sandbox(tmp_path, monkeypatch):
     monkeypatch.setattr(sweep, "BENCHMARKS", tmp_path)
     monkeypatch.setattr(sweep, "RECORDS", tmp_path / "records")
     monkeypatch.setattr(sweep, "RUNS", tmp_path / "runs")
+    monkeypatch.setattr(sweep, "UNFINISHED", tmp_path / "unfinished")
     return tmp_path
 
 
@@ -100,6 +103,27 @@ def test_a_run_leaves_a_record_and_is_then_skipped(sandbox, monkeypatch):
     assert 0 < record["final_head"]["head/modal_mass"] <= 1 and record["final_head"]["head/tau"] == 2.5
     assert (sandbox / "runs" / cell.run_id / "checkpoint.pt").exists()
     assert sweep.run_cell(cell).startswith("skip")
+
+
+def test_an_unfinished_run_packed_here_continues_on_another_machine(sandbox, monkeypatch):
+    cell = sweep.Cell("test", "ppo", "InvertedPendulum-v4", "gaussian", 1, 2048)
+    command = sweep.Cell.command
+    monkeypatch.setattr(sweep.Cell, "command", lambda self: command(self) + ["--num-steps", "1024", "--final-eval-episodes", "2"])  # fmt: skip
+    # the first half of the run, stopped with its checkpoint at step 1024 and no record
+    first_half = cell.command()
+    first_half[first_half.index("--total-timesteps") + 1] = "1024"
+    subprocess.run(first_half, cwd=ROOT, check=True, capture_output=True)
+    sweep.pack_unfinished([cell])
+    assert sweep.pack_path(cell).exists() and not sweep.record_path(cell).exists()
+    shutil.rmtree(sandbox / "runs")  # another machine: only what is committed
+    message = sweep.run_cell(cell)
+    assert message.startswith("done"), message
+    log = (sandbox / "runs" / f"{cell.run_id}.log").read_text()
+    assert "resumed from" in log and "(step 1024)" in log, log
+    record = json.loads(sweep.record_path(cell).read_text())
+    assert min(step for step, _ in record["episodic_return"]) <= 1024, "the first half's logs were not carried"
+    sweep.pack_unfinished([cell])
+    assert not sweep.pack_path(cell).exists(), "a recorded run keeps its pack"
 
 
 def test_aggregate_writes_mean_and_std_over_seeds_and_the_reading(sandbox):
