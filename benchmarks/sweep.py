@@ -43,6 +43,20 @@ RUNS = BENCHMARKS / "runs"  # full run folders (TensorBoard logs); not committed
 UNFINISHED = BENCHMARKS / "unfinished"  # packed run folders of unfinished runs; committed
 SEEDS = (1, 2, 3)
 DISCRETE_HEADS = ("gibbs", "ordinal", "unimodal", "discrete-gaussian")  # the heads that take --num-bins
+# the rows a group is read against, as (row, against) labels compared per env and budget; a
+# group's comparison table and figures take them from whichever group of the grid ran them
+BASELINE_PAIRS = (("gaussian", "gaussian (library PPO)"), ("gaussian, library value loss", "gaussian (library PPO)"),
+                  ("gaussian, library value loss", "gaussian"))  # fmt: skip
+COMPARISONS = {
+    "baseline-hopper": BASELINE_PAIRS,
+    "baseline-more": BASELINE_PAIRS,
+    # discretization alone, then the Poisson shape with its tied width, then both
+    "discrete-gaussian": (
+        ("discrete-gaussian", "gaussian"),
+        ("unimodal (poisson)", "discrete-gaussian"),
+        ("unimodal (poisson)", "gaussian"),
+    ),  # fmt: skip
+}
 
 
 @dataclass(frozen=True)
@@ -363,24 +377,49 @@ def difference_of_means(a: list[float], b: list[float], resamples: int = 10_000)
     return {"difference": difference, "welch_t": welch_t, "p_value": p_value, "low": low, "high": high}
 
 
-def difference_lines(group_cells: list[Cell], records: dict) -> list[str]:
-    """For the baseline groups: each row of an environment against the library's PPO, and ours
-    with the library's value loss against ours with the defaults."""
-    finals: dict[tuple[str, str], list[float]] = {}
-    for cell in group_cells:
+def cells_read_together(group: str, cells: list[Cell]) -> list[Cell]:
+    """A group's cells and, from the whole grid, the rows its comparisons name on the same script,
+    env, budget and seeds (each run once: a run shared by two groups is one record)."""
+    own = [cell for cell in cells if cell.group == group]
+    labels = {label for pair in COMPARISONS.get(group, ()) for label in pair}
+    keys = {(cell.script, cell.env_id, cell.total_timesteps, cell.seed) for cell in own}
+    others = [cell for cell in grid() if cell.label in labels
+              and (cell.script, cell.env_id, cell.total_timesteps, cell.seed) in keys]  # fmt: skip
+    return list({cell.run_id: cell for cell in own + others}.values())
+
+
+def difference_lines(group: str, cells: list[Cell], records: dict) -> list[str]:
+    """The group's comparisons (COMPARISONS), per env and budget, on the final return and on the
+    mean of the last 20 evaluations (where every record of both rows keeps them)."""
+    values: dict[tuple, list[dict]] = {}
+    for cell in cells_read_together(group, cells):
         if cell.run_id in records:
-            finals.setdefault((cell.env_id, cell.label), []).append(records[cell.run_id]["final_eval_mean"])
-    lines = ["| env | row | against | difference of means | Welch t | permutation p | 95 % bootstrap interval |"]
-    lines += ["|---|---|---|---|---|---|---|"]
-    library, ours, mse = "gaussian (library PPO)", "gaussian", "gaussian, library value loss"
-    for env_id in dict.fromkeys(cell.env_id for cell in group_cells):
-        for row, against in ((ours, library), (mse, library), (mse, ours)):
-            a, b = finals.get((env_id, row), []), finals.get((env_id, against), [])
-            if len(a) > 1 and len(b) > 1:
-                d = difference_of_means(a, b)
-                lines.append(f"| {env_id} | {row} ({len(a)}) | {against} ({len(b)}) | {d['difference']:.0f} | "
-                             f"{d['welch_t']:.2f} | {d['p_value']:.3f} | {d['low']:.0f} to {d['high']:.0f} |")  # fmt: skip
+            values.setdefault((cell.env_id, cell.total_timesteps, cell.label), []).append(records[cell.run_id])
+    lines = ["| env | steps | row | against | metric | difference of means | Welch t | permutation p "
+             "| 95 % bootstrap interval |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    metrics = (
+        ("final return", lambda record: record["final_eval_mean"]),
+        ("last 20 evaluations", last_evaluations_mean),
+    )
+    for env_id, steps in dict.fromkeys((cell.env_id, cell.total_timesteps) for cell in cells if cell.group == group):
+        for row, against in COMPARISONS.get(group, ()):
+            for metric, value in metrics:
+                a = [value(record) for record in values.get((env_id, steps, row), [])]
+                b = [value(record) for record in values.get((env_id, steps, against), [])]
+                if len(a) > 1 and len(b) > 1 and None not in a + b:
+                    d = difference_of_means(a, b)
+                    lines.append(f"| {env_id} | {steps:,} | {row} ({len(a)}) | {against} ({len(b)}) | {metric} | "
+                                 f"{d['difference']:.0f} | {d['welch_t']:.2f} | {d['p_value']:.3f} | "
+                                 f"{d['low']:.0f} to {d['high']:.0f} |")  # fmt: skip
     return lines + [""] if len(lines) > 2 else []
+
+
+def figure_stem(group: str, env_id: str, steps: int, cells: list[Cell]) -> str:
+    """A figure's name: the group and env, and the budget where the group runs several on the env
+    (runs of different lengths never share a figure)."""
+    budgets = {cell.total_timesteps for cell in cells if cell.group == group and cell.env_id == env_id}
+    budget = f"_{steps // 1_000_000}M" if steps >= 1_000_000 else f"_{steps // 1000}k"
+    return f"{group}_{env_id}{budget if len(budgets) > 1 else ''}"
 
 
 def aggregate(cells: list[Cell]) -> None:
@@ -450,10 +489,10 @@ def aggregate(cells: list[Cell]) -> None:
                 f"| {script} | {env_id} | {label} | {k} | {steps:,} | {len(done)}/{len(row_cells)} | {result} | {per_seed} | {paper_metric} | {training} | {rate} | {code} |"
             )
         lines.append("")
-        if group.startswith("baseline"):
-            lines += difference_lines(group_cells, records)
-        for env_id in dict.fromkeys(cell.env_id for cell in group_cells):  # the plots of plot_curves
-            for figure in (f"curves_{group}_{env_id}.png", f"end_bin_share_{group}_{env_id}.png"):
+        lines += difference_lines(group, cells, records)
+        for env_id, steps in dict.fromkeys((cell.env_id, cell.total_timesteps) for cell in group_cells):
+            stem = figure_stem(group, env_id, steps, cells)  # the plots of plot_curves
+            for figure in (f"curves_{stem}.png", f"end_bin_share_{stem}.png"):
                 if (BENCHMARKS / figure).exists():
                     lines += [f"![{figure[:-4]}]({figure})", ""]
     machines = sorted({record["machine"] for record in records.values()})
@@ -481,12 +520,15 @@ def plot_curves(cells: list[Cell], records: dict) -> None:
     figures = (("episodic_return", "training episode return", "curves"),
                ("end_bin_mode_share", "end-bin mode share", "end_bin_share"))  # fmt: skip
     for group in dict.fromkeys(cell.group for cell in cells):
-        for env_id in dict.fromkeys(cell.env_id for cell in cells if cell.group == group):
+        shown = cells_read_together(group, cells)  # with the rows the group is read against
+        for env_id, steps in dict.fromkeys(
+            (cell.env_id, cell.total_timesteps) for cell in cells if cell.group == group
+        ):
             for key, ylabel, prefix in figures:
                 rows = {}
-                for cell in cells:
+                for cell in shown:
                     record = records.get(cell.run_id)
-                    if cell.group == group and cell.env_id == env_id and record and record.get(key):
+                    if cell.env_id == env_id and cell.total_timesteps == steps and record and record.get(key):
                         rows.setdefault(f"{cell.script} {cell.label}", []).append(record[key])
                 if not rows:
                     continue
@@ -500,10 +542,10 @@ def plot_curves(cells: list[Cell], records: dict) -> None:
                     axis.fill_between(grid_steps, mean - spread, mean + spread, alpha=0.2)
                 axis.set_xlabel("environment steps")
                 axis.set_ylabel(ylabel)
-                axis.set_title(f"{group}: {env_id} (mean +- sample std over seeds)", fontsize=10)
+                axis.set_title(f"{group}: {env_id}, {steps:,} steps (mean +- sample std over seeds)", fontsize=10)
                 axis.legend(fontsize=8)
                 figure.tight_layout()
-                figure.savefig(BENCHMARKS / f"{prefix}_{group}_{env_id}.png", dpi=100)
+                figure.savefig(BENCHMARKS / f"{prefix}_{figure_stem(group, env_id, steps, cells)}.png", dpi=100)
                 plt.close(figure)
 
 

@@ -189,3 +189,33 @@ def test_runs_start_group_by_group_and_seed_major_within_a_group():
     for group in ("humanoidstandup", "trpo-acktr"):
         seeds = [cell.seed for cell in order if cell.group == group]
         assert seeds == sorted(seeds) and len(set(seeds)) == 3
+
+
+def test_the_discrete_gaussian_is_read_against_gaussian_and_unimodal_of_its_env_and_budget():
+    cells = sweep.grid()
+    together = sweep.cells_read_together("discrete-gaussian", cells)
+    assert len(together) == len({cell.run_id for cell in together})  # each run once
+    for env_id, steps in {(cell.env_id, cell.total_timesteps) for cell in cells if cell.group == "discrete-gaussian"}:
+        for label in ("discrete-gaussian", "gaussian", "unimodal (poisson)"):
+            seeds = [c.seed for c in together if (c.env_id, c.total_timesteps, c.label) == (env_id, steps, label)]
+            assert sorted(seeds) == list(sweep.SEEDS), (env_id, steps, label)
+    assert {c.script for c in together} == {"ppo"} and {c.num_envs for c in together} == {1}
+    # the two Humanoid budgets of the group get a figure each; a group of one budget keeps its name
+    assert sweep.figure_stem("discrete-gaussian", "Humanoid-v4", 3_000_000, cells) == "discrete-gaussian_Humanoid-v4_3M"
+    assert sweep.figure_stem("discrete-gaussian", "Hopper-v4", 300_000, cells) == "discrete-gaussian_Hopper-v4"
+
+
+def test_a_comparison_row_needs_two_seeds_a_side(sandbox):
+    cells = [sweep.Cell("discrete-gaussian", "ppo", "Hopper-v4", "discrete-gaussian", seed, 300_000) for seed in (1, 2)]
+    others = [sweep.Cell("ppo-heads", "ppo", "Hopper-v4", "gaussian", seed, 300_000) for seed in (1, 2)]
+    records = {
+        cell.run_id: {"final_eval_mean": value}
+        for cell, value in zip(cells + others, (3.0, 5.0, 1.0, 2.0), strict=True)
+    }
+    lines = sweep.difference_lines("discrete-gaussian", cells, records)
+    # 4 - 1.5 = 2.5 on the final return; no last-20 row (no record keeps evaluations); the rows
+    # against the unimodal head have no records at all
+    assert (
+        len(lines) == 4
+        and "| Hopper-v4 | 300,000 | discrete-gaussian (2) | gaussian (2) | final return | 2 |" in lines[2]
+    )
