@@ -55,7 +55,7 @@ COMPARISONS = {
         ("discrete-gaussian", "gaussian"),
         ("unimodal (poisson)", "discrete-gaussian"),
         ("unimodal (poisson)", "gaussian"),
-    ),  # fmt: skip
+    ),
 }
 
 
