@@ -43,6 +43,10 @@ RUNS = BENCHMARKS / "runs"  # full run folders (TensorBoard logs); not committed
 UNFINISHED = BENCHMARKS / "unfinished"  # packed run folders of unfinished runs; committed
 SEEDS = (1, 2, 3)
 DISCRETE_HEADS = ("gibbs", "ordinal", "unimodal", "discrete-gaussian")  # the heads that take --num-bins
+# the settings a cell may carry (Cell.settings): the short name its row and run id give each flag
+SETTING_NAMES = {"learning-rate": "lr", "no-anneal-lr": "constant", "gamma": "gamma", "min-std": "min std"}
+RELEASED_SETTINGS = (("learning-rate", "1e-4"), ("no-anneal-lr", ""))  # the paper's released run script
+PAPER_SETTINGS = (("learning-rate", "2e-5"), ("no-anneal-lr", ""), ("gamma", "0.98"))  # the paper's text
 # the rows a group is read against, as (row, against) labels compared per env and budget; a
 # group's comparison table and figures take them from whichever group of the grid ran them
 BASELINE_PAIRS = (("gaussian", "gaussian (library PPO)"), ("gaussian, library value loss", "gaussian (library PPO)"),
@@ -56,6 +60,19 @@ COMPARISONS = {
         ("unimodal (poisson)", "discrete-gaussian"),
         ("unimodal (poisson)", "gaussian"),
     ),
+    # the headline under the paper's settings and its released script's, each against the gaussian
+    # with the same settings and against the same head with this project's defaults
+    **{
+        group: (
+            (f"unimodal (poisson), {name}", f"gaussian, {name}"),
+            (f"gaussian, {name}", "gaussian"),
+            (f"unimodal (poisson), {name}", "unimodal (poisson)"),
+        )
+        for group, name in (
+            ("humanoid-10m-released", "lr 1e-4 constant"),
+            ("humanoid-10m-paper", "lr 2e-5 constant gamma 0.98"),
+        )
+    },
 }
 
 
@@ -79,6 +96,13 @@ class Cell:
     """PPO with the library's value loss: no clipping, weight 0.5 on the squared error"""
     fvp_subsample: int = 1
     """TRPO's --fvp-subsample (1, the default: the whole batch; 5: baselines' trpo_mpi)"""
+    settings: tuple[tuple[str, str], ...] = ()
+    """other settings than the script's defaults, as (flag without its dashes, value) pairs (value ""
+    for a switch); the row and the run id name them (SETTING_NAMES), so they are never pooled with
+    the default rows"""
+
+    def settings_name(self, separator: str) -> str:
+        return separator.join(f"{SETTING_NAMES[flag]} {value}".strip() for flag, value in self.settings)
 
     @property
     def label(self) -> str:
@@ -96,6 +120,8 @@ class Cell:
             name += " (library PPO)"
         if self.script == "trpo" and self.fvp_subsample > 1:
             name += f", Fisher on every {self.fvp_subsample}th sample"
+        if self.settings:
+            name += f", {self.settings_name(' ')}"
         return name
 
     @property
@@ -106,6 +132,7 @@ class Cell:
         envs = f"__E{self.num_envs}" if self.num_envs > 1 else ""
         envs += "__mse" if self.library_value_loss else ""
         envs += f"__fvp{self.fvp_subsample}" if self.script == "trpo" and self.fvp_subsample > 1 else ""
+        envs += f"__{self.settings_name('_').replace(' ', '')}" if self.settings else ""
         return f"{self.script}__{self.env_id}__{self.policy}{variant}{tau}__K{self.num_bins}__{self.total_timesteps}{envs}__s{self.seed}"
 
     def command(self) -> list[str]:
@@ -129,6 +156,8 @@ class Cell:
             command += ["--no-clip-vloss", "--vf-coef", "1.0"]
         if self.script == "trpo" and self.fvp_subsample > 1:
             command += ["--fvp-subsample", str(self.fvp_subsample)]
+        for flag, value in self.settings:
+            command += [f"--{flag}", value] if value else [f"--{flag}"]
         # a checkpoint every 10 iterations: a sweep stopped with Ctrl-C (or killed) continues
         # the run from its last checkpoint rather than from step 0 (with fresh episodes)
         command += ["--save-model", "--save-every", "10"]
@@ -190,6 +219,12 @@ def grid() -> list[Cell]:
             cells += [Cell(group, "ppo", env_id, policy, seed, steps) for seed in SEEDS]
     for policy in ("gaussian", "gaussian-tanh", "beta", "gibbs", "ordinal", "unimodal"):
         cells += [Cell("ppo-heads", "ppo", "Ant-v4", policy, seed, 300_000) for seed in SEEDS]
+    # the headline with the learning rate of the paper's released run script, and with the paper's
+    # stated settings (its minibatch of 64 is the default); a constant rate makes their first 3M
+    # steps what a 3M run would do
+    for group, settings in (("humanoid-10m-released", RELEASED_SETTINGS), ("humanoid-10m-paper", PAPER_SETTINGS)):
+        for policy in ("gaussian", "unimodal"):
+            cells += [Cell(group, "ppo", "Humanoid-v4", policy, seed, 10_000_000, settings=settings) for seed in SEEDS]
     # where the gain comes from: the gaussian discretized onto the same bins, beside every head
     # (discretization alone), and on Humanoid beside gaussian and unimodal (poisson) at 1M and 3M
     for env_id in ("Hopper-v4", "HalfCheetah-v4", "Walker2d-v4", "Ant-v4"):
@@ -215,9 +250,10 @@ class Args:
     groups: list[str] = field(
         default_factory=lambda: ["ppo-heads", "trpo-acktr", "unimodal-variants", "ppo-humanoid", "ppo-num-envs",
                                  "inverted-pendulum", "humanoid-3m", "baseline-hopper", "baseline-more",
-                                 "trpo-humanoid", "humanoidstandup", "humanoid-10m", "discrete-gaussian"]
+                                 "trpo-humanoid", "humanoidstandup", "humanoid-10m", "discrete-gaussian",
+                                 "humanoid-10m-released+humanoid-10m-paper"]
     )  # fmt: skip
-    """groups of the grid to run, in this order"""
+    """groups of the grid to run, in this order; groups joined by "+" (a+b) run seed-major together"""
     workers: int = 2
     """runs in parallel, each a separate process with one torch thread"""
     list_runs: bool = False
@@ -569,18 +605,19 @@ python benchmarks/sweep.py --groups {selection} --run-index $SLURM_ARRAY_TASK_ID
 def run_order(cells: list[Cell], groups: list[str]) -> list[Cell]:
     """The order in which a sweep starts its runs: group by group as --groups lists them (short
     groups first finish first, a long one does not hold them back), and within a group seed-major,
-    so that a group cut short has one seed of every cell before a second of any."""
-    return sorted(cells, key=lambda cell: (groups.index(cell.group), cell.seed))
+    so that a group cut short has one seed of every cell before a second of any. Groups joined by
+    "+" are one group here: seed 1 of all their cells first."""
+    position = {group: index for index, joined in enumerate(groups) for group in joined.split("+")}
+    return sorted(cells, key=lambda cell: (position[cell.group], cell.seed))
 
 
 def main() -> None:
     args = tyro.cli(Args)
-    unknown = set(args.groups) - {cell.group for cell in grid()}
+    groups = [group for joined in args.groups for group in joined.split("+")]
+    unknown = set(groups) - {cell.group for cell in grid()}
     if unknown:
         sys.exit(f"error: unknown group(s) {', '.join(sorted(unknown))}")
-    cells = sorted(
-        (cell for cell in grid() if cell.group in args.groups), key=lambda cell: args.groups.index(cell.group)
-    )
+    cells = sorted((cell for cell in grid() if cell.group in groups), key=lambda cell: groups.index(cell.group))
     if args.list_runs:
         for index, cell in enumerate(cells):
             print(f"{index:3d} {'done ' if record_path(cell).exists() else 'todo '} {cell.run_id}")

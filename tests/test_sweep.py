@@ -219,3 +219,38 @@ def test_a_comparison_row_needs_two_seeds_a_side(sandbox):
         len(lines) == 4
         and "| Hopper-v4 | 300,000 | discrete-gaussian (2) | gaussian (2) | final return | 2 |" in lines[2]
     )
+
+
+def test_cells_with_other_settings_run_them_and_are_never_pooled_with_the_defaults(sandbox):
+    cells = [cell for cell in sweep.grid() if cell.group == "humanoid-10m-released"]
+    released = next(cell for cell in cells if cell.policy == "gaussian" and cell.seed == 1)
+    default = sweep.Cell("humanoid-10m", "ppo", "Humanoid-v4", "gaussian", 1, 10_000_000)
+    assert released.label == "gaussian, lr 1e-4 constant" and default.label == "gaussian"
+    assert released.run_id == "ppo__Humanoid-v4__gaussian__K11__10000000__lr1e-4_constant__s1"
+    command = released.command()
+    assert command[command.index("--learning-rate") + 1] == "1e-4" and "--no-anneal-lr" in command
+    paper = next(cell for cell in sweep.grid() if cell.group == "humanoid-10m-paper")
+    assert paper.command()[paper.command().index("--gamma") + 1] == "0.98" and "gamma 0.98" in paper.label
+    # each group is read against its own gaussian and against the default rows of the same budget
+    together = sweep.cells_read_together("humanoid-10m-released", sweep.grid())
+    assert {c.label for c in together} == {"gaussian, lr 1e-4 constant", "unimodal (poisson), lr 1e-4 constant",
+                                           "gaussian", "unimodal (poisson)"}  # fmt: skip
+    assert {c.total_timesteps for c in together} == {10_000_000}
+    (sandbox / "records").mkdir()
+    for cell, value in ((default, 600.0), (released, 4000.0)):
+        record = {"run_id": cell.run_id, "final_eval_mean": value, "steps_per_second": 1.0, "machine": "m"}
+        (sandbox / "records" / f"{cell.run_id}.json").write_text(json.dumps(record | {"episodic_return": []}))
+    sweep.aggregate([default, released])
+    results = (sandbox / "RESULTS.md").read_text()
+    assert "| gaussian | - | 10,000,000 | 1/1 | 600 (one seed) |" in results
+    assert "| gaussian, lr 1e-4 constant | - | 10,000,000 | 1/1 | 4000 (one seed) |" in results
+
+
+def test_groups_joined_by_a_plus_run_seed_major_together():
+    cells = [cell for cell in sweep.grid() if cell.group.startswith("humanoid-10m-") or cell.group == "trpo-acktr"]
+    order = sweep.run_order(cells, ["humanoid-10m-released+humanoid-10m-paper", "trpo-acktr"])
+    first = order[:4]  # seed 1 of all four cells of the two groups, before any second seed
+    assert {cell.seed for cell in first} == {1} and {cell.group for cell in first} == {"humanoid-10m-released",
+                                                                                       "humanoid-10m-paper"}  # fmt: skip
+    assert [cell.seed for cell in order[:12]] == [1] * 4 + [2] * 4 + [3] * 4
+    assert {cell.group for cell in order[12:]} == {"trpo-acktr"}
