@@ -93,6 +93,8 @@ class Args:
     dimension into --num-bins bins"""
     num_bins: int = 11
     """K, bins per action dimension (the discrete heads)"""
+    min_std: float = 0.0
+    """floor of the gaussian heads' std, std = min-std + exp(log std) (0: none; below 1, the initial std)"""
     tau: float | None = None
     """softmax temperature (default: 2.5 for unimodal as in the paper, 1.5 for gibbs; with
     --learn-tau the start value, by default the middle of the bounds when 1.5 or 2.5 is not inside)"""
@@ -216,19 +218,20 @@ class ClampedBeta(Beta):
 class GaussianHead(nn.Module):
     """Diagonal Gaussian: the mean from the torso, a state-independent log-std (init 0).
     The raw sample is stored and trained on; only the environment sees it clipped.
-    gaussian-tanh puts tanh on the mean only (no squashing of samples, no Jacobian)."""
+    gaussian-tanh puts tanh on the mean only (no squashing of samples, no Jacobian). With a floor
+    (--min-std), std = min_std + exp(log_std): it starts at 1 and, smoothly, never falls below it."""
 
-    def __init__(self, hidden: int, action_dim: int, tanh_mean: bool):
+    def __init__(self, hidden: int, action_dim: int, tanh_mean: bool, min_std: float):
         super().__init__()
         self.mean = layer_init(nn.Linear(hidden, action_dim), std=0.01)
-        self.log_std = nn.Parameter(torch.zeros(action_dim))
-        self.tanh_mean = tanh_mean
+        self.log_std = nn.Parameter(torch.full((action_dim,), math.log1p(-min_std)))
+        self.tanh_mean, self.min_std = tanh_mean, min_std
 
     def forward(self, features: torch.Tensor) -> Distribution:
         mean = self.mean(features)
         if self.tanh_mean:
             mean = torch.tanh(mean)
-        std = self.log_std.exp().expand_as(mean)
+        std = (self.min_std + self.log_std.exp()).expand_as(mean)
         return Independent(Normal(mean, std, validate_args=False), 1, validate_args=False)
 
     def to_unit_action(self, sample: torch.Tensor) -> torch.Tensor:
@@ -238,7 +241,7 @@ class GaussianHead(nn.Module):
         return dist.base_dist.loc
 
     def diagnostics(self, features: torch.Tensor) -> dict[str, float]:
-        return {"std": self.log_std.exp().mean().item()}
+        return {"std": self(features).base_dist.scale.mean().item()}  # the std samples are drawn with
 
 
 class BetaHead(nn.Module):
@@ -448,7 +451,7 @@ class DiscreteGaussianHead(DiscreteHead):
 
 def make_head(args, hidden: int, action_dim: int) -> nn.Module:
     if args.policy in ("gaussian", "gaussian-tanh"):
-        return GaussianHead(hidden, action_dim, tanh_mean=args.policy == "gaussian-tanh")
+        return GaussianHead(hidden, action_dim, tanh_mean=args.policy == "gaussian-tanh", min_std=args.min_std)
     if args.policy == "beta":
         return BetaHead(hidden, action_dim)
     if args.policy == "ordinal":
@@ -979,6 +982,8 @@ def check_policy_args(args) -> None:
             raise UsageError(
                 f"--{name.replace('_', '-')} applies to the gibbs and unimodal heads, not to {args.policy}"
             )
+    if not 0 <= args.min_std < 1 or (args.min_std and args.policy not in ("gaussian", "gaussian-tanh")):
+        raise UsageError(f"--min-std applies to the gaussian heads and lies in [0, 1) (got {args.min_std})")
     tau = resolved_tau(args)
     if tau is not None and not tau > 0:
         raise UsageError(f"--tau must be positive (got {tau})")

@@ -119,7 +119,7 @@ def make_actors(label: str, num_bins: int | None, args: Args, log_std: float | N
     policy, _, variant = label.partition("-") if label.startswith("unimodal") else (label, "", "")
     tau = {"unimodal": args.unimodal_tau, "gibbs": args.gibbs_tau}.get(policy)
     fields = SimpleNamespace(policy=policy, num_bins=num_bins, tau=tau, learn_tau=False, tau_min=1.5, tau_max=3.0,
-                             unimodal_variant=variant or "poisson", ordinal_variant="formula")  # fmt: skip
+                             unimodal_variant=variant or "poisson", ordinal_variant="formula", min_std=0.0)  # fmt: skip
     obs_dim, hidden, actors = args.obs_dim, args.hidden_size, []
     for seed in range(args.seed, args.seed + args.num_inits):
         torch.manual_seed(seed)

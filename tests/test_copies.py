@@ -42,7 +42,8 @@ CONFIGS += [("unimodal", variant, False) for variant in ("poisson", "paper", "re
 def test_heads_behave_identically(module, policy, variant, learn_tau):
     """Same weights and inputs give the same probabilities, log-probabilities and entropies."""
     args = SimpleNamespace(policy=policy, num_bins=7, tau=None, learn_tau=learn_tau, tau_min=1.5, tau_max=3.0,
-                           unimodal_variant=variant, ordinal_variant="formula", hidden_size=16, value_hidden_size=16)  # fmt: skip
+                           unimodal_variant=variant, ordinal_variant="formula", hidden_size=16, value_hidden_size=16,
+                           min_std=0.0)  # fmt: skip
     reference, other = importlib.import_module(REFERENCE), importlib.import_module(module)
     torch.manual_seed(0)
     reference_agent = reference.Agent(5, 2, args)

@@ -37,6 +37,7 @@ def head_args(policy, variant="poisson", learn_tau=False, num_bins=5, tau=None, 
         ordinal_variant="released" if policy == "ordinal" and variant == "released" else "formula",
         hidden_size=hidden_size,
         value_hidden_size=hidden_size,
+        min_std=0.0,
     )
 
 
@@ -409,3 +410,28 @@ def test_discrete_gaussian_can_be_sharp_anywhere():
         with torch.no_grad():
             probs = discrete_gaussian_head(bin_value, 0.02, 11)(torch.zeros(1, 4)).base_dist.probs[0, 0]
         assert probs.max() > 0.999
+
+
+def push_the_std_down(head, features: torch.Tensor, steps: int) -> torch.Tensor:
+    """Adam steps that maximize the likelihood of the mean itself, which drives the std to 0;
+    returns the std the head samples with afterwards."""
+    optimizer = torch.optim.Adam(head.parameters(), lr=0.1)
+    for _ in range(steps):
+        dist = head(features)
+        optimizer.zero_grad()
+        (-dist.log_prob(dist.base_dist.loc.detach())).mean().backward()
+        optimizer.step()
+    return head(features).base_dist.scale
+
+
+@pytest.mark.parametrize("policy", ["gaussian", "gaussian-tanh"])
+def test_the_std_floor_holds_however_hard_the_optimizer_pushes_it_down(policy):
+    torch.manual_seed(0)
+    head = ppo.GaussianHead(4, 3, tanh_mean=policy == "gaussian-tanh", min_std=0.3)
+    features = torch.randn(64, 4)
+    assert torch.allclose(head(features).base_dist.scale, torch.ones(64, 3))  # it starts at 1, as without a floor
+    std = push_the_std_down(head, features, 2000)
+    assert std.min() >= 0.3 and std.max() < 0.31, std  # at the floor, not below it
+    assert head.diagnostics(features)["std"] == pytest.approx(std.mean().item())  # the std samples are drawn with
+    # without a floor, a tenth of the same push takes it below
+    assert push_the_std_down(ppo.GaussianHead(4, 3, tanh_mean=False, min_std=0.0), features, 200).max() < 0.3

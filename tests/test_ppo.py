@@ -173,6 +173,8 @@ def test_cuda_without_a_device_says_so_and_records_the_cpu(tmp_path, capsys):
         ({"tau": float("inf")}, "--tau must be a finite number (got inf)"),
         ({"gamma": float("nan")}, "--gamma must be a finite number (got nan)"),
         ({"ent_coef": float("nan")}, "--ent-coef must be a finite number (got nan)"),
+        ({"min_std": 0.3}, "--min-std applies to the gaussian heads and lies in [0, 1) (got 0.3)"),
+        ({"policy": "gaussian", "min_std": 1.0}, "--min-std applies to the gaussian heads"),
     ],
 )
 def test_bad_input_is_a_usage_error(tmp_path, settings, fragment):
