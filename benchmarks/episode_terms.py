@@ -20,10 +20,16 @@ With --sampled the same episodes are played with actions drawn from the policy, 
 The training return (`episodic_return` in a record) is that stochastic policy's; the evaluations
 are of its mean or modal bin, and the two can differ by more than the seeds do.
 
+Each replay is also written as a small record to commit, benchmarks/records/replays/<run>.json
+(<run>__sampled.json with --sampled; <run> is the checkpoint's folder): the command that reruns it
+and each episode's return, length and reward terms. Checkpoints are not committed, so a number
+quoted from a replay can be checked there after its checkpoint is gone.
+
 Usage:
     python benchmarks/episode_terms.py benchmarks/runs/ppo__Ant-v4__*/checkpoint.pt [--sampled]
 """
 
+import json
 import sys
 from collections import defaultdict
 from dataclasses import dataclass
@@ -33,7 +39,9 @@ import numpy as np
 import torch
 import tyro
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+ROOT = Path(__file__).resolve().parent.parent
+REPLAYS = ROOT / "benchmarks" / "records" / "replays"  # results.py reads only the files of records/ itself
+sys.path.insert(0, str(ROOT))
 import acktr_unimodal  # noqa: E402
 import ppo_unimodal  # noqa: E402
 import trpo_unimodal  # noqa: E402
@@ -87,12 +95,24 @@ def episode_terms(path: str, episodes: int, sampled: bool = False) -> tuple[str,
     return label, rows
 
 
+def write_replay(path: str, episodes: int, sampled: bool, label: str, rows: list[dict[str, float]]) -> Path:
+    """One checkpoint's replay as a record (REPLAYS): the command that reruns it, its label and rows."""
+    checkpoint = Path(path).resolve()
+    shown = checkpoint.relative_to(ROOT) if checkpoint.is_relative_to(ROOT) else checkpoint
+    command = f"python benchmarks/episode_terms.py {shown} --episodes {episodes}" + (" --sampled" if sampled else "")
+    replay = REPLAYS / f"{checkpoint.parent.name}{'__sampled' if sampled else ''}.json"
+    replay.parent.mkdir(parents=True, exist_ok=True)
+    replay.write_text(json.dumps({"command": command, "label": label, "episodes": rows}, indent=1))
+    return replay
+
+
 def main(args: Args) -> None:
     for path in args.checkpoints:
         label, rows = episode_terms(path, args.episodes, args.sampled)
         means = {term: np.mean([row[term] for row in rows]) for term in rows[0]}
         print(f"{label}: " + ", ".join(f"{term} {value:.1f}" for term, value in means.items())
               + f" (mean of {len(rows)} episodes; shortest {min(row['length'] for row in rows):.0f})")  # fmt: skip
+        print(f"  wrote {write_replay(path, args.episodes, args.sampled, label, rows)}")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-"""Run a grid of training runs as independent processes and aggregate them into RESULTS.md.
+"""Run a grid of training runs as independent processes; benchmarks/results.py reads their records
+into RESULTS.md.
 
 Every finished run leaves a small record, benchmarks/records/<run id>.json (its summary.json
 and a down-sampled learning curve), which is meant to be committed: the sweep skips every run
@@ -11,23 +12,24 @@ stop the sweep, pack the unfinished run folders (--pack-unfinished: benchmarks/u
 it continues the run, and a later pack drops the packs of runs recorded since.
 
 Usage:
-    python benchmarks/sweep.py --workers 2                 # run what is missing, then aggregate
+    python benchmarks/sweep.py --workers 2                 # run what is missing, then rewrite RESULTS.md
     python benchmarks/sweep.py --groups ppo-heads --workers 2
     python benchmarks/sweep.py --list-runs                    # show the grid and what is done
-    python benchmarks/sweep.py --aggregate-only            # rewrite RESULTS.md (and plots)
+    python benchmarks/sweep.py --aggregate-only            # only rewrite RESULTS.md and plots (results.py)
     python benchmarks/sweep.py --pack-unfinished           # carry unfinished runs to another machine
     python benchmarks/sweep.py --slurm sweep.sbatch        # the same grid as a SLURM array
 """
 
 from __future__ import annotations
 
-import itertools
 import json
 import os
 import platform
+import signal
 import subprocess
 import sys
 import tarfile
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -47,33 +49,6 @@ DISCRETE_HEADS = ("gibbs", "ordinal", "unimodal", "discrete-gaussian")  # the he
 SETTING_NAMES = {"learning-rate": "lr", "no-anneal-lr": "constant", "gamma": "gamma", "min-std": "min std"}
 RELEASED_SETTINGS = (("learning-rate", "1e-4"), ("no-anneal-lr", ""))  # the paper's released run script
 PAPER_SETTINGS = (("learning-rate", "2e-5"), ("no-anneal-lr", ""), ("gamma", "0.98"))  # the paper's text
-# the rows a group is read against, as (row, against) labels compared per env and budget; a
-# group's comparison table and figures take them from whichever group of the grid ran them
-BASELINE_PAIRS = (("gaussian", "gaussian (library PPO)"), ("gaussian, library value loss", "gaussian (library PPO)"),
-                  ("gaussian, library value loss", "gaussian"))  # fmt: skip
-COMPARISONS = {
-    "baseline-hopper": BASELINE_PAIRS,
-    "baseline-more": BASELINE_PAIRS,
-    # discretization alone, then the Poisson shape with its tied width, then both
-    "discrete-gaussian": (
-        ("discrete-gaussian", "gaussian"),
-        ("unimodal (poisson)", "discrete-gaussian"),
-        ("unimodal (poisson)", "gaussian"),
-    ),
-    # the headline under the paper's settings and its released script's, each against the gaussian
-    # with the same settings and against the same head with this project's defaults
-    **{
-        group: (
-            (f"unimodal (poisson), {name}", f"gaussian, {name}"),
-            (f"gaussian, {name}", "gaussian"),
-            (f"unimodal (poisson), {name}", "unimodal (poisson)"),
-        )
-        for group, name in (
-            ("humanoid-10m-released", "lr 1e-4 constant"),
-            ("humanoid-10m-paper", "lr 2e-5 constant gamma 0.98"),
-        )
-    },
-}
 
 
 @dataclass(frozen=True)
@@ -105,13 +80,20 @@ class Cell:
         return separator.join(f"{SETTING_NAMES[flag]} {value}".strip() for flag, value in self.settings)
 
     @property
-    def label(self) -> str:
-        """The row this run belongs to in RESULTS.md (all seeds together)."""
+    def head(self) -> str:
+        """The policy head with its variant: the label of its row with the script's defaults."""
         name = self.policy
         if self.policy == "unimodal":
             name += f" ({self.variant}{', learned tau' if self.learn_tau else ''})"
         if self.policy == "ordinal" and self.variant == "released":
             name += " (released)"
+        return name
+
+    @property
+    def label(self) -> str:
+        """The row this run belongs to in RESULTS.md (all seeds together): its head, then what else
+        differs from the script's defaults."""
+        name = self.head
         if self.num_envs > 1:
             name += f", {self.num_envs} envs"
         if self.library_value_loss:
@@ -242,6 +224,10 @@ def grid() -> list[Cell]:
             for script, library_value_loss in (("ppo", False), ("ppo", True), ("peer", False)):
                 cells += [Cell(group, script, env_id, "gaussian", seed, 300_000, library_value_loss=library_value_loss)
                           for seed in seeds]  # fmt: skip
+    # two short runs (about a minute) to try a cluster before a real grid: README's "On a cluster"
+    cells += [
+        Cell("cluster-smoke", "ppo", "InvertedPendulum-v4", policy, 1, 81_920) for policy in ("gaussian", "unimodal")
+    ]
     return cells
 
 
@@ -263,7 +249,7 @@ class Args:
     slurm: str | None = None
     """write a SLURM array script for the selected groups to this path and exit"""
     run_index: int | None = None
-    """internal (SLURM array task): run the cell with this index of the selected groups"""
+    """internal (SLURM array task): run the run with this index of the selected groups (--list-runs)"""
     max_runs: int | None = None
     """stop starting new runs after this many (for a sweep spread over several sessions)"""
     pack_unfinished: bool = False
@@ -338,15 +324,32 @@ def unpack_unfinished(cell: Cell) -> None:
             archive.extractall(RUNS, filter="data")
 
 
+running: set[subprocess.Popen] = set()  # the training processes this sweep has started and not seen end
+stopping = threading.Event()
+
+
+def stop_runs(signum, frame) -> None:
+    """SIGTERM (a scheduler's warning before its time limit, a preemption, a plain kill): every
+    running run saves its checkpoint and stops, and no new run starts; the next sweep continues."""
+    stopping.set()
+    for process in list(running):
+        process.terminate()
+
+
 def run_cell(cell: Cell) -> str:
     if record_path(cell).exists():
         return f"skip {cell.run_id} (recorded)"
+    if stopping.is_set():
+        return f"not started {cell.run_id} (the sweep is stopping)"
     start = time.time()
     unpack_unfinished(cell)
     log = RUNS / f"{cell.run_id}.log"
     log.parent.mkdir(parents=True, exist_ok=True)
-    with open(log, "w") as output:
-        process = subprocess.run(cell.command(), cwd=ROOT, stdout=output, stderr=subprocess.STDOUT)
+    with open(log, "a") as output:  # a continued run's log follows the log of its earlier part
+        process = subprocess.Popen(cell.command(), cwd=ROOT, stdout=output, stderr=subprocess.STDOUT)
+        running.add(process)
+        process.wait()
+        running.discard(process)
     if process.returncode in (130, 143):  # Ctrl-C or SIGTERM: the run saved a checkpoint
         return f"stopped {cell.run_id} at its last checkpoint (the next sweep continues it)"
     if process.returncode != 0:
@@ -383,223 +386,30 @@ def run_cell(cell: Cell) -> str:
     return f"done {cell.run_id}: eval {record['final_eval_mean']:.1f}, {time.time() - start:.0f} s"
 
 
-def load_records() -> list[dict]:
-    return [json.loads(path.read_text()) for path in sorted(RECORDS.glob("*.json"))]
-
-
-def last_evaluations_mean(record: dict) -> float | None:
-    """The paper's metric for one run: the mean of its last 20 evaluations (the periodic ones of 5
-    episodes, then the final one of 10). Records written before they kept these values have only a
-    curve binned to 100 points, which holds them as logged when the run had fewer evaluations."""
-    curve = record.get("eval_return", [])
-    values = record.get("last_evaluations") or ([value for _, value in curve[-20:]] if len(curve) < 100 else [])
-    return float(np.mean(values)) if values else None
-
-
-def difference_of_means(a: list[float], b: list[float], resamples: int = 10_000) -> dict[str, float]:
-    """mean(a) - mean(b) with Welch's t, the exact two-sided permutation p-value (the share of
-    all splits of the pooled values into groups of these sizes whose difference is at least as
-    large) and a 95 % bootstrap interval (seeds resampled within each group, fixed stream)."""
-    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    difference = a.mean() - b.mean()
-    welch_t = difference / np.sqrt(a.var(ddof=1) / len(a) + b.var(ddof=1) / len(b))
-    pooled, total = np.concatenate([a, b]), a.sum() + b.sum()
-    split_sums = np.array([pooled[list(chosen)].sum() for chosen in itertools.combinations(range(len(pooled)), len(a))])
-    split_differences = split_sums / len(a) - (total - split_sums) / len(b)
-    p_value = float(np.mean(np.abs(split_differences) >= abs(difference) - 1e-9))
-    generator = np.random.default_rng(0)
-    boot = generator.choice(a, (resamples, len(a))).mean(1) - generator.choice(b, (resamples, len(b))).mean(1)
-    low, high = np.percentile(boot, [2.5, 97.5])
-    return {"difference": difference, "welch_t": welch_t, "p_value": p_value, "low": low, "high": high}
-
-
-def cells_read_together(group: str, cells: list[Cell]) -> list[Cell]:
-    """A group's cells and, from the whole grid, the rows its comparisons name on the same script,
-    env, budget and seeds (each run once: a run shared by two groups is one record)."""
-    own = [cell for cell in cells if cell.group == group]
-    labels = {label for pair in COMPARISONS.get(group, ()) for label in pair}
-    keys = {(cell.script, cell.env_id, cell.total_timesteps, cell.seed) for cell in own}
-    others = [cell for cell in grid() if cell.label in labels
-              and (cell.script, cell.env_id, cell.total_timesteps, cell.seed) in keys]  # fmt: skip
-    return list({cell.run_id: cell for cell in own + others}.values())
-
-
-def difference_lines(group: str, cells: list[Cell], records: dict) -> list[str]:
-    """The group's comparisons (COMPARISONS), per env and budget, on the final return and on the
-    mean of the last 20 evaluations (where every record of both rows keeps them)."""
-    values: dict[tuple, list[dict]] = {}
-    for cell in cells_read_together(group, cells):
-        if cell.run_id in records:
-            values.setdefault((cell.env_id, cell.total_timesteps, cell.label), []).append(records[cell.run_id])
-    lines = ["| env | steps | row | against | metric | difference of means | Welch t | permutation p "
-             "| 95 % bootstrap interval |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
-    metrics = (
-        ("final return", lambda record: record["final_eval_mean"]),
-        ("last 20 evaluations", last_evaluations_mean),
-    )
-    for env_id, steps in dict.fromkeys((cell.env_id, cell.total_timesteps) for cell in cells if cell.group == group):
-        for row, against in COMPARISONS.get(group, ()):
-            for metric, value in metrics:
-                a = [value(record) for record in values.get((env_id, steps, row), [])]
-                b = [value(record) for record in values.get((env_id, steps, against), [])]
-                if len(a) > 1 and len(b) > 1 and None not in a + b:
-                    d = difference_of_means(a, b)
-                    lines.append(f"| {env_id} | {steps:,} | {row} ({len(a)}) | {against} ({len(b)}) | {metric} | "
-                                 f"{d['difference']:.0f} | {d['welch_t']:.2f} | {d['p_value']:.3f} | "
-                                 f"{d['low']:.0f} to {d['high']:.0f} |")  # fmt: skip
-    return lines + [""] if len(lines) > 2 else []
-
-
-def figure_stem(group: str, env_id: str, steps: int, cells: list[Cell]) -> str:
-    """A figure's name: the group and env, and the budget where the group runs several on the env
-    (runs of different lengths never share a figure)."""
-    budgets = {cell.total_timesteps for cell in cells if cell.group == group and cell.env_id == env_id}
-    budget = f"_{steps // 1_000_000}M" if steps >= 1_000_000 else f"_{steps // 1000}k"
-    return f"{group}_{env_id}{budget if len(budgets) > 1 else ''}"
-
-
-def aggregate(cells: list[Cell]) -> None:
-    """RESULTS.md: one table per group, mean and std over seeds of the final deterministic
-    evaluation return and of steps/s; plus learning-curve PNGs when matplotlib is present."""
-    records = {record["run_id"]: record for record in load_records()}
-    plot_curves(cells, records)
-    lines = [
-        "# Results",
-        "",
-        "Generated by `python benchmarks/sweep.py --aggregate-only` from benchmarks/records/.",
-        "",
-    ]
-    lines += [
-        "Final return: deterministic evaluation (10 episodes) at the end of each run, mean +- sample standard",
-        "deviation (ddof 1) over seeds; then each seed's value, in seed order.",
-        "Last 20 evaluations: the paper's metric, each run's mean over its last 20 deterministic evaluations",
-        "(every 10 iterations, 5 episodes; the final one 10; all of them in a run of fewer), mean +- sample",
-        "std over seeds; '-' where a",
-        "record keeps no such values (a long run recorded before they were kept) or the run has no",
-        "periodic evaluations.",
-        "Training return: the stochastic policy's episodes in the last 1 % of each run's steps (the last",
-        "point of its learning curve), mean over seeds.",
-        "Steps/s as measured inside the sweep, where --workers runs share the machine (benchmarks/speed.py",
-        "measures speed alone).",
-        "Code: the commit checked out when each row's records were written (a resumed run may have begun",
-        "on an earlier one); 'earlier': made before records kept it (before a15132d; the reading says",
-        "which code those rows ran).",
-        "",
-    ]
-    for group in dict.fromkeys(cell.group for cell in cells):
-        group_cells = [cell for cell in cells if cell.group == group]
-        example = (
-            " ".join(group_cells[0].command()[1:]).replace(str(ROOT) + "/", "").replace(str(RUNS), "benchmarks/runs")
-        )
-        seeds = ", ".join(map(str, sorted({cell.seed for cell in group_cells})))
-        lines += [f"## {group}", "", f"Each run, e.g.: `python {example}` (seeds {seeds}).", ""]
-        lines += [
-            "| script | env | head | K | steps | seeds done | final return | per seed | last 20 evaluations "
-            "| training return | steps/s | code |"
-        ]
-        lines += ["|---|---|---|---|---|---|---|---|---|---|---|---|"]
-        rows = {}
-        for cell in group_cells:
-            rows.setdefault((cell.script, cell.env_id, cell.label, cell.num_bins, cell.total_timesteps), []).append(
-                cell
-            )
-        for (script, env_id, label, num_bins, steps), row_cells in rows.items():
-            done = [records[cell.run_id] for cell in row_cells if cell.run_id in records]
-            returns = [record["final_eval_mean"] for record in done]
-            speed = [record["steps_per_second"] for record in done]
-            result = f"{np.mean(returns):.0f} +- {np.std(returns, ddof=1):.0f}" if len(returns) > 1 else "-"
-            if len(returns) == 1:
-                result = f"{returns[0]:.0f} (one seed)"
-            per_seed = ", ".join(f"{value:.0f}" for value in returns) or "-"
-            paper = [last_evaluations_mean(record) for record in done]
-            paper = [value for value in paper if value is not None and len(paper) == len(done)]
-            paper_metric = f"{np.mean(paper):.0f} +- {np.std(paper, ddof=1):.0f}" if len(paper) > 1 else "-"
-            if len(paper) == 1:
-                paper_metric = f"{paper[0]:.0f} (one seed)"
-            rate = f"{np.mean(speed):.0f}" if speed else "-"
-            last = [record["episodic_return"][-1][1] for record in done if record["episodic_return"]]
-            training = f"{np.mean(last):.0f}" if last else "-"
-            k = num_bins if label.split()[0] in DISCRETE_HEADS else "-"
-            code = ", ".join(sorted({record.get("commit", "earlier") for record in done})) or "-"
-            lines.append(
-                f"| {script} | {env_id} | {label} | {k} | {steps:,} | {len(done)}/{len(row_cells)} | {result} | {per_seed} | {paper_metric} | {training} | {rate} | {code} |"
-            )
-        lines.append("")
-        lines += difference_lines(group, cells, records)
-        for env_id, steps in dict.fromkeys((cell.env_id, cell.total_timesteps) for cell in group_cells):
-            stem = figure_stem(group, env_id, steps, cells)  # the plots of plot_curves
-            for figure in (f"curves_{stem}.png", f"end_bin_share_{stem}.png"):
-                if (BENCHMARKS / figure).exists():
-                    lines += [f"![{figure[:-4]}]({figure})", ""]
-    machines = sorted({record["machine"] for record in records.values()})
-    lines += [f"Machines: {'; '.join(machines) or 'none yet'}.", ""]
-    # the reading of the tables is written by hand (benchmarks/reading.md) and copied in as it
-    # is: after new records, read it against the tables again
-    reading = BENCHMARKS / "reading.md"
-    if reading.exists():
-        lines += [reading.read_text().rstrip(), ""]
-    (BENCHMARKS / "RESULTS.md").write_text("\n".join(lines))
-    print(f"wrote {BENCHMARKS / 'RESULTS.md'} from {len(records)} records")
-
-
-def plot_curves(cells: list[Cell], records: dict) -> None:
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        print("learning-curve plots skipped: matplotlib is not installed (pip install -r requirements-bench.txt)")
-        return
-    # the training return of every row, and the end-bin mode share of the discrete heads (the
-    # share of states whose modal bin is -1 or +1: near 1 means bang-bang control)
-    figures = (("episodic_return", "training episode return", "curves"),
-               ("end_bin_mode_share", "end-bin mode share", "end_bin_share"))  # fmt: skip
-    for group in dict.fromkeys(cell.group for cell in cells):
-        shown = cells_read_together(group, cells)  # with the rows the group is read against
-        for env_id, steps in dict.fromkeys(
-            (cell.env_id, cell.total_timesteps) for cell in cells if cell.group == group
-        ):
-            for key, ylabel, prefix in figures:
-                rows = {}
-                for cell in shown:
-                    record = records.get(cell.run_id)
-                    if cell.env_id == env_id and cell.total_timesteps == steps and record and record.get(key):
-                        rows.setdefault(f"{cell.script} {cell.label}", []).append(record[key])
-                if not rows:
-                    continue
-                figure, axis = plt.subplots(figsize=(7, 4.5))
-                for label, curves in rows.items():
-                    grid_steps = np.linspace(0, max(curve[-1][0] for curve in curves), 100)
-                    values = np.array([np.interp(grid_steps, *zip(*curve, strict=True)) for curve in curves])
-                    mean = values.mean(0)
-                    spread = values.std(0, ddof=1) if len(curves) > 1 else np.zeros_like(mean)
-                    axis.plot(grid_steps, mean, label=f"{label} ({len(curves)} seeds)")
-                    axis.fill_between(grid_steps, mean - spread, mean + spread, alpha=0.2)
-                axis.set_xlabel("environment steps")
-                axis.set_ylabel(ylabel)
-                axis.set_title(f"{group}: {env_id}, {steps:,} steps (mean +- sample std over seeds)", fontsize=10)
-                axis.legend(fontsize=8)
-                figure.tight_layout()
-                figure.savefig(BENCHMARKS / f"{prefix}_{figure_stem(group, env_id, steps, cells)}.png", dpi=100)
-                plt.close(figure)
-
-
-def write_slurm(path: str, cells: list[Cell], groups: list[str]) -> None:
+def write_slurm(path: str, runs: list[Cell], groups: list[str]) -> None:
+    """A SLURM array script, one task per run. SLURM sends the task SIGTERM 5 minutes before its
+    time limit (--signal): the run saves its checkpoint and stops, and the task puts itself back in
+    the queue, where it continues from that checkpoint; a preempted task (--requeue) does the same."""
     selection = " ".join(groups)
     script = f"""#!/bin/bash
 #SBATCH --job-name=unimodal-sweep
-#SBATCH --array=0-{len(cells) - 1}
+#SBATCH --array=0-{len(runs) - 1}
 #SBATCH --cpus-per-task=1
 #SBATCH --time=24:00:00
-#SBATCH --output=benchmarks/runs/slurm-%A_%a.log
-# One grid cell per array task; afterwards, on any node:
+#SBATCH --signal=B:TERM@300
+#SBATCH --requeue
+#SBATCH --output={RUNS}/slurm-%A_%a.log
+#SBATCH --open-mode=append
+# One run of the grid per array task; afterwards, on any node:
 #   python benchmarks/sweep.py --groups {selection} --aggregate-only
 cd {ROOT}
-python benchmarks/sweep.py --groups {selection} --run-index $SLURM_ARRAY_TASK_ID
+{sys.executable} benchmarks/sweep.py --groups {selection} --run-index $SLURM_ARRAY_TASK_ID &
+trap 'kill -TERM $!; wait $!; scontrol requeue "${{SLURM_ARRAY_JOB_ID}}_${{SLURM_ARRAY_TASK_ID}}"' TERM
+wait $!
 """
+    RUNS.mkdir(parents=True, exist_ok=True)  # SLURM writes the task logs there, and does not create it
     Path(path).write_text(script)
-    print(f"wrote {path}: {len(cells)} array tasks; submit with: sbatch {path}")
+    print(f"wrote {path}: {len(runs)} array tasks; submit with: sbatch {path}")
 
 
 def run_order(cells: list[Cell], groups: list[str]) -> list[Cell]:
@@ -611,32 +421,38 @@ def run_order(cells: list[Cell], groups: list[str]) -> list[Cell]:
     return sorted(cells, key=lambda cell: (position[cell.group], cell.seed))
 
 
-def main() -> None:
-    args = tyro.cli(Args)
-    groups = [group for joined in args.groups for group in joined.split("+")]
-    unknown = set(groups) - {cell.group for cell in grid()}
+def selected_cells(groups: list[str]) -> list[Cell]:
+    """The cells of these groups (groups joined by "+" count one by one), group by group in this order."""
+    names = [group for joined in groups for group in joined.split("+")]
+    unknown = set(names) - {cell.group for cell in grid()}
     if unknown:
         sys.exit(f"error: unknown group(s) {', '.join(sorted(unknown))}")
-    cells = sorted((cell for cell in grid() if cell.group in groups), key=lambda cell: groups.index(cell.group))
+    return sorted((cell for cell in grid() if cell.group in names), key=lambda cell: names.index(cell.group))
+
+
+def main() -> None:
+    args = tyro.cli(Args)
+    cells = selected_cells(args.groups)
+    runs = list({cell.run_id: cell for cell in cells}.values())  # a run shared by two groups runs once
+    signal.signal(signal.SIGTERM, stop_runs)
     if args.list_runs:
-        for index, cell in enumerate(cells):
+        for index, cell in enumerate(runs):
             print(f"{index:3d} {'done ' if record_path(cell).exists() else 'todo '} {cell.run_id}")
         return
     if args.slurm:
-        write_slurm(args.slurm, cells, args.groups)
+        write_slurm(args.slurm, runs, args.groups)
         return
     if args.pack_unfinished:
         pack_unfinished(cells)
         return
     if args.run_index is not None:
-        print(run_cell(cells[args.run_index]))  # a run shared by two groups is skipped the second time
+        print(run_cell(runs[args.run_index]), flush=True)
         return
     if not args.aggregate_only:
-        unique = {cell.run_id: cell for cell in cells}  # a run shared by two groups runs once
-        missing = run_order([cell for cell in unique.values() if not record_path(cell).exists()], args.groups)
+        missing = run_order([cell for cell in runs if not record_path(cell).exists()], args.groups)
         todo = missing[: args.max_runs]
-        recorded = len(unique) - len(missing)
-        print(f"{recorded} of {len(unique)} runs recorded; starting {len(todo)} with {args.workers} workers")
+        recorded = len(runs) - len(missing)
+        print(f"{recorded} of {len(runs)} runs recorded; starting {len(todo)} with {args.workers} workers")
         pool = ThreadPoolExecutor(args.workers)
         futures = [pool.submit(run_cell, cell) for cell in todo]
         try:
@@ -649,7 +465,9 @@ def main() -> None:
             pool.shutdown(wait=True, cancel_futures=True)
             sys.exit(130)
         pool.shutdown()
-    aggregate(cells)
+    import results  # the reading side, beside this file; it imports this one, so not at the top
+
+    results.aggregate(cells)
 
 
 if __name__ == "__main__":

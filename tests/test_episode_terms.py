@@ -1,9 +1,11 @@
 """benchmarks/episode_terms.py: a checkpoint's final evaluation replayed, term by term."""
 
 import importlib.util
+import json
 
 import numpy as np
 import pytest
+import tyro
 from conftest import ROOT, run_script, train_in_process
 
 import trpo_unimodal as trpo
@@ -40,3 +42,16 @@ def test_sampled_actions_replay_the_same_episodes_each_time_and_differ_from_the_
     assert label == "trpo Ant-v4 unimodal s1 at 128 (sampled actions)"
     assert episode_terms.episode_terms(path, episodes=2, sampled=True)[1] == sampled  # seeded per episode
     assert episode_terms.episode_terms(path, episodes=2)[1] != sampled
+
+
+def test_each_replay_is_written_as_a_record_with_the_command_that_reruns_it(tmp_path, monkeypatch):
+    train_in_process(trpo, tmp_path, policy="unimodal", **TINY)
+    monkeypatch.setattr(episode_terms, "REPLAYS", tmp_path / "replays")
+    path = str(tmp_path / "run" / "checkpoint.pt")
+    episode_terms.main(episode_terms.Args([path], episodes=2, sampled=True))
+    replay = json.loads((tmp_path / "replays" / "run__sampled.json").read_text())  # named by the run's folder
+    assert (replay["label"], replay["episodes"]) == episode_terms.episode_terms(path, episodes=2, sampled=True)
+    assert [row["length"] for row in replay["episodes"]] and {"return", "ctrl"} <= set(replay["episodes"][0])
+    python, script, *arguments = replay["command"].split()
+    assert (python, script) == ("python", "benchmarks/episode_terms.py")
+    assert tyro.cli(episode_terms.Args, args=arguments) == episode_terms.Args([path], episodes=2, sampled=True)

@@ -1,13 +1,12 @@
-"""benchmarks/sweep.py: the grid the results table promises, its records, resume and aggregation."""
+"""benchmarks/sweep.py: the grid the results table promises, its records and resume (tests/test_results.py
+reads them)."""
 
 import importlib.util
 import json
 import shutil
 import subprocess
 import sys
-from dataclasses import replace
 
-import numpy as np
 import pytest
 from conftest import ROOT
 
@@ -126,37 +125,6 @@ def test_an_unfinished_run_packed_here_continues_on_another_machine(sandbox, mon
     assert not sweep.pack_path(cell).exists(), "a recorded run keeps its pack"
 
 
-def test_aggregate_writes_mean_and_std_over_seeds_and_the_reading(sandbox):
-    cells = [sweep.Cell("ppo-heads", "ppo", "Hopper-v4", "gaussian", seed, 300_000) for seed in sweep.SEEDS]
-    cells.append(replace(cells[0], policy="ordinal"))
-    (sandbox / "records").mkdir()
-    for cell, value in zip(cells[:2], (1000.0, 3000.0), strict=True):
-        record = {"run_id": cell.run_id, "final_eval_mean": value, "steps_per_second": 500.0, "machine": "m"}
-        record |= {"commit": "abc1234"} if value > 2000 else {}  # the other one is an earlier record
-        record["episodic_return"] = [(0, 0.0), (300_000, value)]
-        (sandbox / "records" / f"{cell.run_id}.json").write_text(json.dumps(record))
-    (sandbox / "reading.md").write_text("## Reading\n\nhand-written\n")
-    sweep.aggregate(cells)
-    results = (sandbox / "RESULTS.md").read_text()
-    # the sample standard deviation (ddof 1) of 1000 and 3000 is 1414, and each seed's value follows
-    assert (
-        "| ppo | Hopper-v4 | gaussian | - | 300,000 | 2/3 | 2000 +- 1414 | 1000, 3000 | - | 2000 | 500 | abc1234, earlier |"
-        in results
-    )
-    assert "| ppo | Hopper-v4 | ordinal | 11 | 300,000 | 0/1 | - | - | - | - | - | - |" in results
-    assert results.rstrip().endswith("hand-written")
-
-
-def test_difference_of_means_by_exact_permutation():
-    # 1, 2, 3 against 4, 5, 6: of the 20 splits of six values into three and three, only the
-    # given one and its mirror image are as far apart (difference -3)
-    result = sweep.difference_of_means([1.0, 2.0, 3.0], [4.0, 5.0, 6.0])
-    assert result["difference"] == -3.0 and result["p_value"] == 2 / 20
-    assert result["welch_t"] == pytest.approx(-3.0 / (2 / 3) ** 0.5)
-    assert -5.0 <= result["low"] < result["high"] <= -1.0
-    assert sweep.difference_of_means([1.0, 3.0], [1.0, 3.0])["p_value"] == 1.0
-
-
 def test_the_peer_and_library_value_loss_cells():
     peer = sweep.Cell("baseline-hopper", "peer", "Hopper-v4", "gaussian", 4, 300_000)
     assert peer.command()[1].endswith("benchmarks/peer_ppo.py") and peer.label == "gaussian (library PPO)"
@@ -173,14 +141,6 @@ def test_the_peer_and_library_value_loss_cells():
     assert whole.run_id == "trpo__Hopper-v4__gaussian__K11__300000__s1" and "--fvp-subsample" not in whole.command()
 
 
-def test_the_paper_metric_is_the_mean_of_the_last_20_evaluations():
-    logged = {"last_evaluations": [1.0] * 5 + [3.0] * 15, "eval_return": [(step, 0.0) for step in range(100)]}
-    assert sweep.last_evaluations_mean(logged) == 2.5
-    short = {"eval_return": [(step, float(step)) for step in range(30)]}  # fewer than 100: as logged
-    assert sweep.last_evaluations_mean(short) == np.mean(range(10, 30))
-    assert sweep.last_evaluations_mean({"eval_return": [(step, 1.0) for step in range(100)]}) is None  # binned
-
-
 def test_runs_start_group_by_group_and_seed_major_within_a_group():
     cells = [cell for cell in sweep.grid() if cell.group in ("trpo-acktr", "humanoidstandup")]
     order = sweep.run_order(cells, ["humanoidstandup", "trpo-acktr"])
@@ -191,59 +151,25 @@ def test_runs_start_group_by_group_and_seed_major_within_a_group():
         assert seeds == sorted(seeds) and len(set(seeds)) == 3
 
 
-def test_the_discrete_gaussian_is_read_against_gaussian_and_unimodal_of_its_env_and_budget():
-    cells = sweep.grid()
-    together = sweep.cells_read_together("discrete-gaussian", cells)
-    assert len(together) == len({cell.run_id for cell in together})  # each run once
-    for env_id, steps in {(cell.env_id, cell.total_timesteps) for cell in cells if cell.group == "discrete-gaussian"}:
-        for label in ("discrete-gaussian", "gaussian", "unimodal (poisson)"):
-            seeds = [c.seed for c in together if (c.env_id, c.total_timesteps, c.label) == (env_id, steps, label)]
-            assert sorted(seeds) == list(sweep.SEEDS), (env_id, steps, label)
-    assert {c.script for c in together} == {"ppo"} and {c.num_envs for c in together} == {1}
-    # the two Humanoid budgets of the group get a figure each; a group of one budget keeps its name
-    assert sweep.figure_stem("discrete-gaussian", "Humanoid-v4", 3_000_000, cells) == "discrete-gaussian_Humanoid-v4_3M"
-    assert sweep.figure_stem("discrete-gaussian", "Hopper-v4", 300_000, cells) == "discrete-gaussian_Hopper-v4"
-
-
-def test_a_comparison_row_needs_two_seeds_a_side(sandbox):
-    cells = [sweep.Cell("discrete-gaussian", "ppo", "Hopper-v4", "discrete-gaussian", seed, 300_000) for seed in (1, 2)]
-    others = [sweep.Cell("ppo-heads", "ppo", "Hopper-v4", "gaussian", seed, 300_000) for seed in (1, 2)]
-    records = {
-        cell.run_id: {"final_eval_mean": value}
-        for cell, value in zip(cells + others, (3.0, 5.0, 1.0, 2.0), strict=True)
-    }
-    lines = sweep.difference_lines("discrete-gaussian", cells, records)
-    # 4 - 1.5 = 2.5 on the final return; no last-20 row (no record keeps evaluations); the rows
-    # against the unimodal head have no records at all
-    assert (
-        len(lines) == 4
-        and "| Hopper-v4 | 300,000 | discrete-gaussian (2) | gaussian (2) | final return | 2 |" in lines[2]
-    )
-
-
-def test_cells_with_other_settings_run_them_and_are_never_pooled_with_the_defaults(sandbox):
+def test_cells_with_other_settings_run_them_and_name_them():
     cells = [cell for cell in sweep.grid() if cell.group == "humanoid-10m-released"]
     released = next(cell for cell in cells if cell.policy == "gaussian" and cell.seed == 1)
     default = sweep.Cell("humanoid-10m", "ppo", "Humanoid-v4", "gaussian", 1, 10_000_000)
     assert released.label == "gaussian, lr 1e-4 constant" and default.label == "gaussian"
+    assert released.head == default.head == "gaussian"  # the same head: only the label names the settings
     assert released.run_id == "ppo__Humanoid-v4__gaussian__K11__10000000__lr1e-4_constant__s1"
     command = released.command()
     assert command[command.index("--learning-rate") + 1] == "1e-4" and "--no-anneal-lr" in command
     paper = next(cell for cell in sweep.grid() if cell.group == "humanoid-10m-paper")
     assert paper.command()[paper.command().index("--gamma") + 1] == "0.98" and "gamma 0.98" in paper.label
-    # each group is read against its own gaussian and against the default rows of the same budget
-    together = sweep.cells_read_together("humanoid-10m-released", sweep.grid())
-    assert {c.label for c in together} == {"gaussian, lr 1e-4 constant", "unimodal (poisson), lr 1e-4 constant",
-                                           "gaussian", "unimodal (poisson)"}  # fmt: skip
-    assert {c.total_timesteps for c in together} == {10_000_000}
-    (sandbox / "records").mkdir()
-    for cell, value in ((default, 600.0), (released, 4000.0)):
-        record = {"run_id": cell.run_id, "final_eval_mean": value, "steps_per_second": 1.0, "machine": "m"}
-        (sandbox / "records" / f"{cell.run_id}.json").write_text(json.dumps(record | {"episodic_return": []}))
-    sweep.aggregate([default, released])
-    results = (sandbox / "RESULTS.md").read_text()
-    assert "| gaussian | - | 10,000,000 | 1/1 | 600 (one seed) |" in results
-    assert "| gaussian, lr 1e-4 constant | - | 10,000,000 | 1/1 | 4000 (one seed) |" in results
+
+
+def test_the_selected_groups_come_group_by_group_and_an_unknown_one_is_an_error():
+    cells = sweep.selected_cells(["humanoid-10m-released+humanoid-10m-paper", "trpo-acktr"])
+    groups = list(dict.fromkeys(cell.group for cell in cells))
+    assert groups == ["humanoid-10m-released", "humanoid-10m-paper", "trpo-acktr"] and len(cells) == 6 + 6 + 18
+    with pytest.raises(SystemExit, match="unknown group"):
+        sweep.selected_cells(["ppo-heads", "no-such-group"])
 
 
 def test_groups_joined_by_a_plus_run_seed_major_together():
