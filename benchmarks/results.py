@@ -47,6 +47,8 @@ COMPARISONS = {
         ("unimodal (poisson)", "discrete-gaussian"),
         ("unimodal (poisson)", "gaussian"),
     ),
+    # ACKTR: each K against the gaussian
+    "acktr-paper": tuple((f"unimodal (poisson){k}", "gaussian") for k in (", K 9", "", ", K 15")),
     # the headline under the paper's settings and its released script's, each against the gaussian
     # with the same settings and against the same head with this project's defaults
     **{

@@ -87,6 +87,8 @@ class Cell:
             name += f" ({self.variant}{', learned tau' if self.learn_tau else ''})"
         if self.policy == "ordinal" and self.variant == "released":
             name += " (released)"
+        if self.policy in DISCRETE_HEADS and self.num_bins != 11:  # K 11 is every script's default
+            name += f", K {self.num_bins}"
         return name
 
     @property
@@ -224,6 +226,15 @@ def grid() -> list[Cell]:
             for script, library_value_loss in (("ppo", False), ("ppo", True), ("peer", False)):
                 cells += [Cell(group, script, env_id, "gaussian", seed, 300_000, library_value_loss=library_value_loss)
                           for seed in seeds]  # fmt: skip
+    # ACKTR where the paper's figure claims a large margin for unimodal (Walker2d, Swimmer,
+    # HalfCheetah, Humanoid; K = 9, 11, 15 against the gaussian), with ACKTR's defaults
+    for env_id, steps, bins in (("Walker2d-v4", 1_000_000, (9, 11, 15)), ("HalfCheetah-v4", 1_000_000, (9, 11, 15)),
+                                ("Swimmer-v4", 1_000_000, (9, 11, 15)), ("Humanoid-v4", 3_000_000, (11,))):  # fmt: skip
+        cells += [Cell("acktr-paper", "acktr", env_id, "gaussian", seed, steps) for seed in SEEDS]
+        for num_bins in bins:
+            cells += [
+                Cell("acktr-paper", "acktr", env_id, "unimodal", seed, steps, num_bins=num_bins) for seed in SEEDS
+            ]
     # two short runs (about a minute) to try a cluster before a real grid: README's "On a cluster"
     cells += [
         Cell("cluster-smoke", "ppo", "InvertedPendulum-v4", policy, 1, 81_920) for policy in ("gaussian", "unimodal")

@@ -180,3 +180,14 @@ def test_groups_joined_by_a_plus_run_seed_major_together():
                                                                                        "humanoid-10m-paper"}  # fmt: skip
     assert [cell.seed for cell in order[:12]] == [1] * 4 + [2] * 4 + [3] * 4
     assert {cell.group for cell in order[12:]} == {"trpo-acktr"}
+
+
+def test_the_acktr_group_runs_every_k_of_the_paper_beside_the_gaussian():
+    cells = [cell for cell in sweep.grid() if cell.group == "acktr-paper"]
+    assert len(cells) == 3 * (1 + 3) * 3 + 2 * 3 and {cell.script for cell in cells} == {"acktr"}
+    labels = {(cell.env_id, cell.label) for cell in cells}
+    for env_id in ("Walker2d-v4", "HalfCheetah-v4", "Swimmer-v4"):
+        assert {label for env, label in labels if env == env_id} == {
+            "gaussian", "unimodal (poisson), K 9", "unimodal (poisson)", "unimodal (poisson), K 15"}  # fmt: skip
+    nine = next(cell for cell in cells if cell.num_bins == 9)
+    assert nine.command()[nine.command().index("--num-bins") + 1] == "9" and "__K9__" in nine.run_id
