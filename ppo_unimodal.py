@@ -54,7 +54,7 @@ class Args:
     total_timesteps: int = 1_000_000
     """environment steps to train for (all environments together)"""
     num_envs: int = 1
-    """parallel environments (stepped in this process, one after another)"""
+    """parallel environments (stepped in this process, one after another; at most 256)"""
     torch_threads: int = 1
     """torch CPU threads; one is fastest for these small networks"""
     cuda: bool = False
@@ -62,7 +62,7 @@ class Args:
     output_dir: str = "runs"
     """folder that holds one sub-folder per run (TensorBoard logs, checkpoint, summary.json)"""
     run_name: str | None = None
-    """name of the run folder; default: env__ppo__policy__seed__time"""
+    """name of the run folder in --output-dir, never one of another run; default: env__ppo__policy__seed__time"""
 
     # --- policy head ---
     policy: Literal["gaussian", "gaussian-tanh", "beta", "gibbs", "ordinal", "unimodal", "discrete-gaussian"] = (
@@ -71,11 +71,11 @@ class Args:
     """policy head; the discrete ones (gibbs, ordinal, unimodal, discrete-gaussian) split each action
     dimension into --num-bins bins"""
     num_bins: int = 11
-    """K, bins per action dimension (the discrete heads)"""
+    """K, bins per action dimension of the discrete heads, 2 to 1000 (to 100 for the paper and released variants)"""
     min_std: float = 0.0
     """floor of the gaussian heads' std, std = min-std + exp(log std) (0: none; below 1, the initial std)"""
     tau: float | None = None
-    """softmax temperature (default: 2.5 for unimodal as in the paper, 1.5 for gibbs; with
+    """softmax temperature in [0.001, 1000] (default: 2.5 for unimodal as in the paper, 1.5 for gibbs; with
     --learn-tau the start value, by default the middle of the bounds when 1.5 or 2.5 is not inside)"""
     learn_tau: bool = False
     """learn one temperature per action dimension, kept smoothly inside [tau-min, tau-max]"""
@@ -90,9 +90,9 @@ class Args:
     """formula: the ordinal head of Tang & Agrawal's paper; released: the per-bin transform their
     released code computes instead (see README)"""
     hidden_size: int = 128
-    """units in each of the two hidden layers of the policy network (paper: 128)"""
+    """units in each of the two hidden layers of the policy network (paper: 128; at most 4096)"""
     value_hidden_size: int = 128
-    """units in each of the two hidden layers of the value network (paper: 128 for PPO)"""
+    """units in each of the two hidden layers of the value network (paper: 128 for PPO; at most 4096)"""
 
     # --- PPO ---
     learning_rate: float = 3e-4
@@ -138,9 +138,9 @@ class Args:
     save_every: int = 10
     """iterations between checkpoints of a run that saves"""
     resume: str | None = None
-    """continue the run saved in this checkpoint (it keeps checkpointing)"""
+    """continue the run of this checkpoint, in its folder (it keeps checkpointing; one stopped at its end finishes)"""
     eval_checkpoint: str | None = None
-    """only evaluate this checkpoint (its own settings) for --final-eval-episodes episodes"""
+    """only evaluate this checkpoint (its own settings; any other given must agree) for --final-eval-episodes"""
 
 
 ALGORITHM = "ppo"
@@ -315,11 +315,8 @@ class DiscreteHead(nn.Module):
     def diagnostics(self, features: torch.Tensor) -> dict[str, float]:
         modal_mass, mode = self(features).base_dist.probs.max(-1)
         mode_at_end = ((mode == 0) | (mode == self.num_bins - 1)).float().mean(0)
-        stats = {
-            "modal_mass": modal_mass.mean().item(),
-            "end_bin_mode_share": mode_at_end.mean().item(),
-            "end_bin_mode_share_max": mode_at_end.max().item(),
-        }
+        stats = {"modal_mass": modal_mass.mean().item(), "end_bin_mode_share": mode_at_end.mean().item(),
+                 "end_bin_mode_share_max": mode_at_end.max().item()}  # fmt: skip
         if hasattr(self, "temperature"):
             stats["tau"] = self.temperature().mean().item()
         return stats
@@ -476,7 +473,10 @@ def make_env(env_id: str, render_mode: str | None = None) -> gym.Env:
     """One environment whose actions are expressed in [-1, 1]^D (rescaled to its Box bounds)."""
     try:
         env = gym.make(env_id, render_mode=render_mode)
-    except gym.error.Error as error:
+    except (gym.error.Error, ImportError) as error:  # ImportError: a package the id needs is not installed
+        if env_id[-3:] in ("-v2", "-v3") and f"{env_id[:-3]}-v4" in gym.registry:  # the paper's, on mujoco-py
+            raise UsageError(f"{env_id} needs mujoco-py (unmaintained); {env_id[:-3]}-v4 is the same model on the "
+                             f"maintained mujoco bindings, -v5 a revision: use {env_id[:-3]}-v4") from None  # fmt: skip
         raise UsageError(f"cannot make environment {env_id!r}: {error}") from None
     space = env.action_space
     if not isinstance(space, gym.spaces.Box) or not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):
@@ -759,8 +759,7 @@ class UsageError(Exception):
 
 
 class RunError(Exception):
-    """A loss or gradient became NaN or infinite, or a checkpoint could not be written: the
-    run stops with status 1 and keeps its last good checkpoint."""
+    """A non-finite loss or gradient, or a checkpoint that cannot be written: status 1, the last good one kept."""
 
 
 def check_finite(iteration: int, **quantities: torch.Tensor) -> None:
@@ -769,42 +768,39 @@ def check_finite(iteration: int, **quantities: torch.Tensor) -> None:
             raise RunError(f"non-finite {name.replace('_', ' ')} at iteration {iteration}")
 
 
+# Bounds far above any use (the paper: 1 environment, 64 to 128 units): a slip is one line, not out of memory
+MAX_SIZES = {"num_envs": 256, "hidden_size": 4096, "value_hidden_size": 4096}
+
+
 def check_positive(args, *names: str, or_zero: bool = False) -> None:
     for name in names:
-        value = getattr(args, name)
-        if not (value >= 0 if or_zero else value > 0):  # "not" also rejects NaN
+        value, at_most = getattr(args, name), MAX_SIZES.get(name, math.inf)
+        if not (value >= 0 if or_zero else value > 0) or value > at_most:  # "not" also rejects NaN
             kind = "must not be negative" if or_zero else "must be positive"
-            raise UsageError(f"--{name.replace('_', '-')} {kind} (got {value})")
+            bound = f" and at most {at_most}" if at_most < math.inf else ""
+            raise UsageError(f"--{name.replace('_', '-')} {kind}{bound} (got {value})")
 
 
 def check_policy_args(args) -> None:
     """Reject head settings that have no meaning, with a message that says why."""
-    if args.policy in DISCRETE_HEADS and args.num_bins < 2:
-        raise UsageError(f"--num-bins must be at least 2 (got {args.num_bins})")
-    for name in ("tau", "learn_tau"):
-        if getattr(args, name) not in (None, False) and args.policy not in DEFAULT_TAU:
-            raise UsageError(
-                f"--{name.replace('_', '-')} applies to the gibbs and unimodal heads, not to {args.policy}"
-            )
+    max_bins = 100 if args.policy == "unimodal" and args.unimodal_variant != "poisson" else 1000  # K^2 memory there
+    if args.policy in DISCRETE_HEADS and not 2 <= args.num_bins <= max_bins:
+        raise UsageError(f"--num-bins must be at least 2 and at most {max_bins} for this head (got {args.num_bins})")
+    if (args.tau is not None or args.learn_tau) and args.policy not in DEFAULT_TAU:
+        raise UsageError(f"--tau and --learn-tau apply to the gibbs and unimodal heads, not to {args.policy}")
     if not 0 <= args.min_std < 1 or (args.min_std and args.policy not in ("gaussian", "gaussian-tanh")):
         raise UsageError(f"--min-std applies to the gaussian heads and lies in [0, 1) (got {args.min_std})")
-    tau = resolved_tau(args)
-    if tau is not None and not tau > 0:
-        raise UsageError(f"--tau must be positive (got {tau})")
-    if args.learn_tau:
-        check_positive(args, "tau_min")
-        if not args.tau_min < args.tau_max:
-            raise UsageError(f"--tau-min ({args.tau_min}) must be below --tau-max ({args.tau_max})")
-        if not args.tau_min < tau < args.tau_max:
-            raise UsageError(
-                f"a learned temperature starts at --tau = {tau}, which must lie strictly between "
-                f"--tau-min {args.tau_min} and --tau-max {args.tau_max}"
-            )
+    # a temperature divides float32 logits, where 1e-300 is 0 and 1e300 infinite (the paper's are 1 to 3)
+    if (tau := resolved_tau(args)) is not None and not 1e-3 <= tau <= 1e3:
+        raise UsageError(f"--tau must lie in [0.001, 1000] (got {tau})")
+    if args.learn_tau and not 1e-3 <= args.tau_min < tau < args.tau_max <= 1e3:
+        raise UsageError(f"a learned temperature starts at --tau = {tau}, which must lie strictly between --tau-min "
+                         f"{args.tau_min} and --tau-max {args.tau_max}, within [0.001, 1000]")  # fmt: skip
 
 
 def check_run_args(args) -> None:
     """The settings all training scripts share: every number finite, the seed, the discount, the
-    head, the budget, evaluation and saving."""
+    head, sizes, the budget, evaluation and saving, the run name."""
     for name, value in vars(args).items():
         if isinstance(value, float) and not math.isfinite(value):
             raise UsageError(f"--{name.replace('_', '-')} must be a finite number (got {value})")
@@ -817,10 +813,11 @@ def check_run_args(args) -> None:
     check_positive(args, "total_timesteps", "num_envs", "num_steps", "torch_threads", "hidden_size",
                    "value_hidden_size", "eval_episodes", "final_eval_episodes", "save_every")  # fmt: skip
     check_positive(args, "eval_every", or_zero=True)
-    if args.total_timesteps < args.num_envs * args.num_steps:
-        raise UsageError(
-            f"--total-timesteps ({args.total_timesteps}) is below one rollout ({args.num_envs * args.num_steps} steps)"
-        )
+    rollout = args.num_envs * args.num_steps  # advantages are normalized by their spread: one sample has none
+    if not 2 <= rollout <= args.total_timesteps:
+        raise UsageError(f"a rollout ({rollout} steps) must have at least 2 and at most --total-timesteps steps")
+    if args.run_name and (os.path.basename(args.run_name) != args.run_name or args.run_name in (".", "..")):
+        raise UsageError(f"--run-name must name a folder in --output-dir, without '/' or '..' (got {args.run_name!r})")
 
 
 def setup_torch(args) -> torch.device:
@@ -854,6 +851,7 @@ CHECKPOINT_KEYS = ("env_id", "num_envs", "num_steps", "gamma", "policy", "num_bi
 MAY_CHANGE_ON_RESUME = {"total_timesteps", "torch_threads", "cuda", "output_dir", "run_name", "resume", "eval_every",
                         "eval_episodes", "final_eval_episodes", "capture_video", "save_model",
                         "save_every"}  # fmt: skip
+CHECKPOINT_PARTS = {"algorithm", "args", "iteration", "global_step", "agent", "normalizer", "algorithm_state", "rng"}
 
 
 def load_checkpoint(path: str, args=None) -> dict:
@@ -862,35 +860,39 @@ def load_checkpoint(path: str, args=None) -> dict:
         checkpoint = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as error:  # noqa: BLE001 - any unreadable file gets the same one-line error
         raise UsageError(f"cannot read checkpoint {path!r}: {type(error).__name__}") from None
-    if not isinstance(checkpoint, dict) or checkpoint.get("algorithm") != ALGORITHM:
-        raise UsageError(f"{path!r} is not a checkpoint of {ALGORITHM}_unimodal.py")
-    saved = checkpoint["args"]
-    different = [f"--{k.replace('_', '-')} {saved.get(k)} (given {getattr(args, k)})" for k in CHECKPOINT_KEYS
-                 if args is not None and saved.get(k) != getattr(args, k)]  # fmt: skip
-    if different:
-        raise UsageError(f"checkpoint {path!r} was saved with other settings: {', '.join(different)}")
-    if args is not None and args.total_timesteps // (args.num_envs * args.num_steps) <= checkpoint["iteration"]:
-        raise UsageError(
-            f"--total-timesteps {args.total_timesteps} is not beyond the checkpoint's step {checkpoint['global_step']}"
-        )
+    complete = isinstance(checkpoint, dict) and CHECKPOINT_PARTS <= checkpoint.keys()
+    if not complete or checkpoint["algorithm"] != ALGORITHM:
+        raise UsageError(f"{path!r} is not a (complete) checkpoint of {ALGORITHM}_unimodal.py")
+    if args is not None:
+        saved, step = checkpoint["args"], checkpoint["global_step"]
+        different = [f"--{k.replace('_', '-')} {saved.get(k)} (given {getattr(args, k)})" for k in CHECKPOINT_KEYS
+                     if saved.get(k) != getattr(args, k)]  # fmt: skip
+        if different:
+            raise UsageError(f"checkpoint {path!r} was saved with other settings: {', '.join(different)}")
+        # a run stopped at its last step (in its last iteration or final evaluation) has no summary: resuming ends it
+        summary = os.path.join(os.path.dirname(path), "summary.json")
+        finished = os.path.exists(summary) and json.load(open(summary)).get("global_step") == step
+        last_iteration = args.total_timesteps // (args.num_envs * args.num_steps)
+        if last_iteration < checkpoint["iteration"] or (last_iteration == checkpoint["iteration"] and finished):
+            raise UsageError(f"the run of {path!r} is {'finished' if finished else 'saved'} at step {step}: to train "
+                             "on, give a --total-timesteps beyond it")  # fmt: skip
     return checkpoint
 
 
-def resumed_settings(args, argv: list[str]):
-    """The settings of a resumed run: the checkpoint's own, except those of MAY_CHANGE_ON_RESUME
-    that the command line (argv) gives; any other setting it gives must agree with the checkpoint."""
-    saved = load_checkpoint(args.resume)["args"]
+def saved_settings(args, argv: list[str], path: str, may_change: set[str]):
+    """The settings of the run saved at path (resumed or evaluated): its own, except those of
+    may_change that the command line (argv) gives; any other setting it gives must agree with them."""
+    saved = load_checkpoint(path)["args"]
     named = {token[2:].split("=")[0].replace("-", "_") for token in argv if token.startswith("--")}
     given = {name[3:] if name.startswith("no_") and not hasattr(args, name) else name for name in named}
-    disagree = sorted(
-        name for name in given - MAY_CHANGE_ON_RESUME if saved.get(name, getattr(args, name)) != getattr(args, name)
-    )
+    disagree = sorted(k for k in given - may_change if saved.get(k, getattr(args, k)) != getattr(args, k))
     if disagree:
-        settings = ", ".join(
-            f"--{name.replace('_', '-')} {saved[name]} (given {getattr(args, name)})" for name in disagree
-        )
-        raise UsageError(f"{args.resume!r} continues with its own settings; it was saved with {settings}")
-    kept = saved.keys() - given - {"output_dir", "run_name", "resume", "eval_checkpoint"}  # it stays in its folder
+        settings = ", ".join(f"--{k.replace('_', '-')} {saved[k]} (given {getattr(args, k)})" for k in disagree)
+        raise UsageError(f"{path!r} keeps its own settings; it was saved with {settings}")
+    elsewhere = os.path.realpath(args.output_dir) != os.path.dirname(os.path.dirname(os.path.realpath(path)))
+    if path == args.resume and "output_dir" in given and elsewhere and not args.run_name:
+        raise UsageError("a resumed run stays in its folder, not --output-dir (with --run-name too: a new one there)")
+    kept = saved.keys() - given - {"output_dir", "run_name", "resume", "eval_checkpoint"}
     return replace(args, **{name: saved[name] for name in kept if hasattr(args, name)})
 
 
@@ -906,10 +908,9 @@ def restore(checkpoint: dict, agent: Agent, normalizer: Normalizer) -> tuple[int
 
 @dataclass
 class Run:
-    """What a run keeps from its start to its end besides the training loop's own variables:
-    what it evaluates and saves, where it writes, and what its logs remember between
-    iterations. The first Ctrl-C or SIGTERM sets stop_signal, and the run saves and stops at
-    the end of that iteration."""
+    """What a run keeps from its start to its end besides the training loop's own variables: what it
+    evaluates and saves, where it writes, what its logs remember between iterations. The first Ctrl-C or
+    SIGTERM sets stop_signal: the run saves and stops after that iteration (in its final evaluation: at once)."""
 
     args: object
     agent: Agent
@@ -926,6 +927,7 @@ class Run:
     last_eval: float | None = None
     recent_returns: deque = field(default_factory=lambda: deque(maxlen=20))
     stop_signal: int | None = None
+    final_step: int | None = None  # the step of the final evaluation while it runs: a signal stops it at once
 
     @property
     def num_iterations(self) -> int:
@@ -933,29 +935,33 @@ class Run:
 
     def handle_signal(self, signum, frame):
         if self.stop_signal is not None and signum == signal.SIGINT:  # the second Ctrl-C: stop now, unsaved
-            checkpoint = os.path.join(self.dir, "checkpoint.pt")
-            if os.path.exists(checkpoint):
-                raise KeyboardInterrupt(f"stopped without saving; the last checkpoint is {checkpoint} "
-                                        f"(continue with --resume {checkpoint})")  # fmt: skip
-            raise KeyboardInterrupt("stopped without saving; this run wrote no checkpoint")
+            path = os.path.join(self.dir, "checkpoint.pt")
+            last = f"the last checkpoint is {path} (continue with --resume {path})" if os.path.exists(path) else ""
+            raise KeyboardInterrupt(f"stopped without saving; {last or 'this run wrote no checkpoint'}")
         self.stop_signal = signum
+        if self.final_step is not None:  # its result is not saved: stop at once, the resumed run evaluates again
+            save_checkpoint(self, self.num_iterations, self.final_step)
         print(f"\n{signal.Signals(signum).name}: stopping after this iteration (Ctrl-C again: now)", flush=True)
 
 
 def start_run(args, agent, normalizer, eval_env, algorithm_state) -> tuple[Run, int, int, dict | None]:
-    """With --resume, the saved state; the run folder (a resumed run continues in its own unless
-    --run-name is given) with TensorBoard, purged of the events after the saved step; signals."""
-    checkpoint = load_checkpoint(args.resume, args) if args.resume else None
+    """With --resume, the saved state; the run folder (a resumed run continues in its own unless --run-name
+    is given; never another run's) with TensorBoard, purged of the events after the saved step; signals."""
+    checkpoint = load_checkpoint(args.resume, args) if args.resume is not None else None
     start_iteration, global_step = restore(checkpoint, agent, normalizer) if checkpoint else (0, 0)
-    if args.resume and not args.run_name:
-        run_dir = os.path.dirname(os.path.abspath(args.resume))
-    else:
-        default_name = f"{args.env_id}__{ALGORITHM}__{args.policy}__{args.seed}__{int(time.time())}"
-        run_dir = os.path.join(args.output_dir, args.run_name or default_name)
+    saved_dir = os.path.dirname(os.path.realpath(args.resume)) if checkpoint else None
+    run_name = args.run_name or f"{args.env_id}__{ALGORITHM}__{args.policy}__{args.seed}__{int(time.time())}"
+    run_dir = saved_dir if checkpoint and not args.run_name else os.path.join(args.output_dir, run_name)
+    held = os.listdir(run_dir) if os.path.isdir(run_dir) else []
+    run_files = [name for name in held if name.startswith(("checkpoint.pt", "summary.json", "events.out"))]
+    if run_files and os.path.realpath(run_dir) != saved_dir:  # another run's folder: only its own resume writes there
+        raise UsageError(f"the run folder {run_dir!r} holds a run: give another --run-name, or --resume its checkpoint")
     try:
         os.makedirs(run_dir, exist_ok=True)
     except OSError as error:
         raise UsageError(f"cannot create the run folder {run_dir!r}: {error.strerror}") from None
+    if not os.access(run_dir, os.W_OK | os.X_OK):  # an existing folder, e.g. on a read-only file system
+        raise UsageError(f"cannot write to the run folder {run_dir!r}")
     from torch.utils.tensorboard import SummaryWriter  # imported here: importing the heads stays light
 
     writer = SummaryWriter(run_dir, purge_step=global_step + 1 if checkpoint else None)
@@ -971,9 +977,10 @@ def start_run(args, agent, normalizer, eval_env, algorithm_state) -> tuple[Run, 
     return run, start_iteration, global_step, checkpoint["algorithm_state"] if checkpoint else None
 
 
-def save_checkpoint(run: Run, iteration: int, global_step: int) -> str:
+def save_checkpoint(run: Run, iteration: int, global_step: int) -> None:
     """Write to a temporary file and rename it over the old one: a crash or a full disk
-    mid-write never leaves a truncated checkpoint, and the previous one stays."""
+    mid-write never leaves a truncated checkpoint, and the previous one stays. After a signal
+    the run ends here, with the command that continues it and status 128 + the signal."""
     path = os.path.join(run.dir, "checkpoint.pt")
     state = {"algorithm": ALGORITHM, "args": asdict(run.args), "iteration": iteration, "global_step": global_step,
              "wall_seconds": run.earlier_seconds + time.time() - run.start_time, "agent": run.agent.state_dict(),
@@ -986,7 +993,13 @@ def save_checkpoint(run: Run, iteration: int, global_step: int) -> str:
         if os.path.exists(f"{path}.tmp"):
             os.remove(f"{path}.tmp")
         raise RunError(f"cannot write checkpoint {path}: {str(error).splitlines()[0]}") from None
-    return path
+    if run.stop_signal is not None:  # the same command line, with --resume pointing at the new checkpoint
+        argv = sys.argv[:]
+        if "--resume" in argv:
+            del argv[argv.index("--resume") : argv.index("--resume") + 2]
+        print(f"saved {path}; continue with:\n  python {shlex.join([*argv, '--resume', path])}")
+        run.writer.close()
+        sys.exit(128 + run.stop_signal)
 
 
 def end_iteration(run: Run, batch: Batch, episodes: list, scalars: dict, iteration: int, global_step: int) -> None:
@@ -1020,14 +1033,7 @@ def end_iteration(run: Run, batch: Batch, episodes: list, scalars: dict, iterati
     print(f"iter {iteration:5d}/{run.num_iterations} | step {global_step:9d} | return {recent} | eval {last_eval} | "
           f"{steps_per_second:6.0f} steps/s | ETA {duration(eta)}", flush=True)  # fmt: skip
     if run.stop_signal is not None or (run.saves and iteration % args.save_every == 0):
-        path = save_checkpoint(run, iteration, global_step)
-    if run.stop_signal is not None:  # the same command line, with --resume pointing at the new checkpoint
-        argv = sys.argv[:]
-        if "--resume" in argv:
-            del argv[argv.index("--resume") : argv.index("--resume") + 2]
-        print(f"saved {path}; continue with:\n  python {shlex.join([*argv, '--resume', path])}")
-        writer.close()
-        sys.exit(128 + run.stop_signal)
+        save_checkpoint(run, iteration, global_step)
 
 
 def duration(seconds: float) -> str:
@@ -1037,9 +1043,9 @@ def duration(seconds: float) -> str:
 def finish_run(run: Run, envs, global_step: int) -> dict:
     """The final deterministic evaluation, the last checkpoint, an optional video, summary.json."""
     args, agent = run.args, run.agent
-    eval_start = time.time()
+    eval_start, run.final_step = time.time(), global_step
     returns = evaluate(agent, run.normalizer, run.eval_env, args.final_eval_episodes, args.seed)
-    run.eval_seconds += time.time() - eval_start
+    run.eval_seconds, run.final_step = run.eval_seconds + time.time() - eval_start, None
     run.writer.add_scalar("eval/episodic_return", float(np.mean(returns)), global_step)
     if run.saves:
         save_checkpoint(run, run.num_iterations, global_step)
@@ -1062,16 +1068,13 @@ def finish_run(run: Run, envs, global_step: int) -> dict:
     return summary
 
 
-def evaluate_checkpoint(args) -> None:
-    """--eval-checkpoint: rebuild the agent with the checkpoint's own settings and evaluate it."""
-    if args.resume:
+def evaluate_checkpoint(args, argv: list[str] = ()) -> None:
+    """--eval-checkpoint: rebuild the agent with the checkpoint's settings (any argv gives must agree), evaluate it."""
+    if args.resume is not None:
         raise UsageError("--resume and --eval-checkpoint exclude each other: give one (evaluate, or continue training)")
-    checkpoint = load_checkpoint(args.eval_checkpoint)
-    try:
-        saved = Args(**checkpoint["args"])
-    except TypeError as error:  # saved by a version of this script with other settings
-        raise UsageError(f"checkpoint {args.eval_checkpoint!r} does not fit this script: {error}") from None
-    env = make_env(saved.env_id)
+    check_positive(args, "final_eval_episodes")  # the one setting it takes from the command line
+    saved = saved_settings(args, list(argv), args.eval_checkpoint, {"eval_checkpoint", "final_eval_episodes"})
+    env, checkpoint = make_env(saved.env_id), load_checkpoint(args.eval_checkpoint)
     agent = Agent(env.observation_space.shape[0], env.action_space.shape[0], saved)
     normalizer = Normalizer(env.observation_space.shape[0], saved.num_envs, saved.gamma)
     restore(checkpoint, agent, normalizer)
@@ -1083,12 +1086,12 @@ def evaluate_checkpoint(args) -> None:
 def main(train) -> None:
     """Parse the command line and train (or only evaluate). Bad input ends with one line and
     status 2, a non-finite loss with status 1, a second Ctrl-C with status 130."""
-    args = tyro.cli(Args)
+    args, argv = tyro.cli(Args), sys.argv[1:]
     try:
-        if args.eval_checkpoint:
-            evaluate_checkpoint(args)
+        if args.eval_checkpoint is not None:
+            evaluate_checkpoint(args, argv)
         else:
-            train(resumed_settings(args, sys.argv[1:]) if args.resume else args)
+            train(args if args.resume is None else saved_settings(args, argv, args.resume, MAY_CHANGE_ON_RESUME))
     except UsageError as error:
         print(f"error: {error}", file=sys.stderr)
         sys.exit(2)

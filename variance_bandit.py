@@ -80,6 +80,7 @@ class Args:
     """folder for the results and plot (an earlier run's files there are overwritten)"""
 
     def __post_init__(self) -> None:  # bad input: main prints the one-line message and exits with status 2
+        self.heads = tuple(dict.fromkeys(self.heads))  # a head given twice is measured once, in one column
         taus = [tau for tau in (self.unimodal_tau, self.gibbs_tau) if tau is not None]
         numbers = {name: value for name, value in vars(self).items() if isinstance(value, float)}
         not_finite = [
@@ -87,7 +88,9 @@ class Args:
         ]
         problems = [
             (bool(not_finite), f"every number must be finite (got {', '.join(not_finite)})"),
-            (not self.heads, "--heads needs at least one head"),
+            (not 0 <= self.seed < 2**32, f"--seed must lie in [0, 2**32) (got {self.seed})"),
+            (self.constant_reward == 0, "--constant-reward must not be 0: every estimate g = R grad log p would be 0"),
+            (not (self.heads and self.sigmas), "--heads and --sigmas need at least one value each"),
             (min(self.num_bins, default=0) < 2, f"--num-bins needs values of at least 2 (got {self.num_bins})"),
             (self.num_inits < 2, f"--num-inits must be at least 2 for a spread (got {self.num_inits})"),
             (not 0 <= self.mc_inits <= self.num_inits, f"--mc-inits must be in [0, --num-inits] (got {self.mc_inits})"),
@@ -390,11 +393,9 @@ def run(args: Args) -> dict:
         print(f"{head:>17} {case} measured ({time.time() - start:5.1f} s)", flush=True)
     seconds, zs = time.time() - start, [abs(check["z"]) for check in checks if check["z"] is not None]
     print("\n" + "\n\n".join(make_tables(stats, checks, args)) + "\n")
-    print(
-        f"Monte-Carlo checks: {len(zs)} with a z, largest |z| = {max(zs, default=0.0):.2f}; "
-        f"{len(checks) - len(zs)} with fewer than {MIN_OFF_MODE} samples outside the modal bin (the exact variance "
-        f"comes from bins of probability below {MIN_OFF_MODE} / samples)"
-    )
+    print(f"Monte-Carlo checks: {len(zs)} with a z, largest |z| = {max(zs, default=0.0):.2f}; {len(checks) - len(zs)} "
+          f"with fewer than {MIN_OFF_MODE} samples outside the modal bin (the exact variance comes from bins of "
+          f"probability below {MIN_OFF_MODE} / samples)")  # fmt: skip
     command = " ".join(["python", os.path.basename(sys.argv[0]), *sys.argv[1:]])
     summary = dict(command=command, args=dataclasses.asdict(args), measure_seconds=seconds,
                    torch_version=torch.__version__, state=state.flatten().tolist(), records=records,

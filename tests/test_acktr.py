@@ -317,7 +317,10 @@ def test_resume_continues_from_the_saved_state(tmp_path, monkeypatch):
         (dict(momentum=-0.5), "--momentum must lie in [0, 1)"),
         (dict(value_iterations=-1), "--value-iterations must not be negative"),
         (dict(num_bins=1), "--num-bins must be at least 2"),  # the shared checks run too
-        (dict(total_timesteps=10), "is below one rollout"),
+        (dict(total_timesteps=10), "must have at least 2 and at most --total-timesteps"),
+        (dict(num_steps=1, total_timesteps=1), "a rollout (1 steps) must have at least 2"),  # no spread to normalize by
+        (dict(hidden_size=10_000), "--hidden-size must be positive and at most 4096"),
+        (dict(env_id="Walker2d-v3"), "use Walker2d-v4"),
     ],
 )
 def test_bad_settings_give_a_usage_error(tmp_path, settings, fragment):

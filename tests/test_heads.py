@@ -279,9 +279,9 @@ def test_learned_tau_stays_in_bounds_and_gets_gradient():
     ("overrides", "message"),
     [
         ({"num_bins": 1}, "--num-bins must be at least 2"),
-        ({"tau": 0.0}, "--tau must be positive"),
-        ({"tau": -1.0}, "--tau must be positive"),
-        ({"learn_tau": True, "tau": 2.0, "tau_min": 3.5}, "must be below --tau-max"),
+        ({"tau": 0.0}, "--tau must lie in"),
+        ({"tau": -1.0}, "--tau must lie in"),
+        ({"learn_tau": True, "tau": 2.0, "tau_min": 3.5}, "strictly between --tau-min 3.5 and --tau-max 3.0"),
         ({"learn_tau": True, "tau": 3.5}, "strictly between"),
     ],
 )

@@ -2,6 +2,7 @@
 logs, resume, signals, checkpoints, one-line errors, the non-finite guard; then learning (slow)."""
 
 import json
+import os
 import re
 import shutil
 import signal
@@ -131,10 +132,134 @@ def test_a_signal_saves_a_checkpoint_that_loads(tmp_path, signum):
     assert "Hopper-v4 unimodal after" in result.stdout
 
 
+@pytest.mark.parametrize("where", ["last iteration", "final evaluation"])
+def test_a_run_stopped_at_its_end_is_finished_by_its_resume(tmp_path, monkeypatch, capsys, where):
+    """SIGTERM in the last iteration, or in the middle of the final evaluation: the run stops with a
+    checkpoint at its last step and no summary.json; resumed with the same budget it evaluates and
+    writes its summary (the returns of a run never stopped), and resumed once more it says it is finished."""
+    whole = train_in_process(ppo, tmp_path, "whole", **TINY | dict(final_eval_episodes=2))
+    end_iteration, evaluate = ppo.end_iteration, ppo.evaluate
+
+    def last_iteration_signalled(run, batch, episodes, scalars, iteration, global_step):
+        if iteration == run.num_iterations:
+            os.kill(os.getpid(), signal.SIGTERM)
+        end_iteration(run, batch, episodes, scalars, iteration, global_step)
+
+    def evaluation_signalled(agent, normalizer, env, episodes, seed):  # after its first episode
+        evaluate(agent, normalizer, env, 1, seed)
+        os.kill(os.getpid(), signal.SIGTERM)
+        return evaluate(agent, normalizer, env, episodes, seed)
+
+    if where == "last iteration":
+        monkeypatch.setattr(ppo, "end_iteration", last_iteration_signalled)
+    else:
+        monkeypatch.setattr(ppo, "evaluate", evaluation_signalled)
+    with pytest.raises(SystemExit) as stop:
+        train_in_process(ppo, tmp_path, **TINY | dict(final_eval_episodes=2))
+    monkeypatch.undo()
+    checkpoint = tmp_path / "run" / "checkpoint.pt"
+    assert stop.value.code == 128 + signal.SIGTERM and f"--resume {checkpoint}" in capsys.readouterr().out
+    assert torch.load(checkpoint, weights_only=False)["global_step"] == 128
+    assert not (tmp_path / "run" / "summary.json").exists()
+    summary = train_in_process(ppo, tmp_path, resume=str(checkpoint), **TINY | dict(final_eval_episodes=2))
+    assert summary["global_step"] == 128 and summary["final_eval_returns"] == whole["final_eval_returns"]
+    with pytest.raises(ppo.UsageError, match="is finished at step 128: to train on, give a --total-timesteps beyond"):
+        train_in_process(ppo, tmp_path, resume=str(checkpoint), **TINY)
+
+
+def test_a_run_folder_is_written_only_by_its_own_run(tmp_path):
+    """--run-name of a folder that holds a run (checkpoint, summary or logs) is refused before anything
+    is written, also for the resume of another run; its own resume continues in it."""
+    train_in_process(ppo, tmp_path, "done", save_model=True, **TINY)
+    train_in_process(ppo, tmp_path, "other", save_model=True, **TINY)
+    (tmp_path / "crashed").mkdir()
+    (tmp_path / "crashed" / "events.out.tfevents.1.host").write_bytes(b"")  # a run killed before its first save
+    files = {path: path.read_bytes() for path in tmp_path.rglob("*") if path.is_file()}
+    done = str(tmp_path / "done" / "checkpoint.pt")
+    for name, resume in [("done", None), ("crashed", None), ("other", done)]:
+        with pytest.raises(ppo.UsageError, match=f"the run folder '{tmp_path / name}' holds a run: give another"):
+            ppo.train(
+                ppo.Args(**TINY | dict(total_timesteps=256), output_dir=str(tmp_path), run_name=name, resume=resume)
+            )
+    assert {path: path.read_bytes() for path in tmp_path.rglob("*") if path.is_file()} == files
+    (tmp_path / "fresh").mkdir()
+    (tmp_path / "fresh" / "slurm.out").write_text("")  # not a run's file
+    assert train_in_process(ppo, tmp_path, "fresh", **TINY)["global_step"] == 128
+    assert (
+        train_in_process(ppo, tmp_path, "done", resume=done, **TINY | dict(total_timesteps=256))["global_step"] == 256
+    )
+
+
+def test_a_run_folder_that_cannot_be_written_is_one_line(tmp_path, monkeypatch):
+    """As on a read-only file system (where even root cannot write): one line, not a TensorBoard traceback."""
+    train_in_process(ppo, tmp_path, save_model=True, **TINY)
+    access = os.access
+    monkeypatch.setattr(os, "access", lambda path, mode: access(path, mode) and not str(path).endswith("run"))
+    with pytest.raises(ppo.UsageError, match=f"cannot write to the run folder '{tmp_path / 'run'}'"):
+        train_in_process(
+            ppo, tmp_path, resume=str(tmp_path / "run" / "checkpoint.pt"), **TINY | dict(total_timesteps=256)
+        )
+
+
+def test_a_resumed_run_stays_in_its_folder(tmp_path):
+    """--resume with an --output-dir other than its folder's is refused (it would go unused); the same one,
+    or --run-name with it (a new folder there), is taken."""
+    train_in_process(ppo, tmp_path, save_model=True, **TINY)
+    checkpoint = str(tmp_path / "run" / "checkpoint.pt")
+
+    def resumed(output_dir, run_name=None):
+        argv = ["--resume", checkpoint, "--output-dir", str(output_dir)] + (
+            ["--run-name", run_name] if run_name else []
+        )
+        args = ppo.Args(resume=checkpoint, output_dir=str(output_dir), run_name=run_name)
+        return ppo.saved_settings(args, argv, checkpoint, ppo.MAY_CHANGE_ON_RESUME)
+
+    with pytest.raises(ppo.UsageError, match="a resumed run stays in its folder, not --output-dir"):
+        resumed(tmp_path / "elsewhere")
+    assert resumed(tmp_path).num_steps == 64 and resumed(tmp_path / "elsewhere", "new").num_steps == 64
+
+
 def test_eval_checkpoint_only_evaluates(tmp_path, capsys):
     train_in_process(ppo, tmp_path, save_model=True, **TINY)
     ppo.evaluate_checkpoint(ppo.Args(eval_checkpoint=str(tmp_path / "run" / "checkpoint.pt"), final_eval_episodes=2))
     assert "Hopper-v4 unimodal after 128 steps: eval return" in capsys.readouterr().out
+
+
+def test_eval_checkpoint_checks_its_arguments(tmp_path):
+    """--final-eval-episodes 0 is refused, and so is a setting given that differs from the checkpoint's."""
+    train_in_process(ppo, tmp_path, save_model=True, **TINY)
+    checkpoint = str(tmp_path / "run" / "checkpoint.pt")
+    with pytest.raises(ppo.UsageError, match=re.escape("--final-eval-episodes must be positive (got 0)")):
+        ppo.evaluate_checkpoint(ppo.Args(eval_checkpoint=checkpoint, final_eval_episodes=0))
+    for flag, value, saved in [("--env-id", "Walker2d-v4", "Hopper-v4"), ("--policy", "gaussian", "unimodal")]:
+        args = ppo.Args(eval_checkpoint=checkpoint, **{flag[2:].replace("-", "_"): value})
+        with pytest.raises(
+            ppo.UsageError, match=re.escape(f"keeps its own settings; it was saved with {flag} {saved}")
+        ):
+            ppo.evaluate_checkpoint(args, ["--eval-checkpoint", checkpoint, flag, value])
+
+
+@pytest.mark.parametrize(
+    ("cli_args", "fragment"),
+    [
+        (["--eval-checkpoint", ""], "cannot read checkpoint ''"),
+        (["--resume", ""], "cannot read checkpoint ''"),
+        (["--env-id", "Hopper-v3"], "use Hopper-v4"),
+    ],
+)
+def test_what_trained_a_fresh_run_or_ended_in_a_traceback_is_one_line(tmp_path, cli_args, fragment):
+    result = run_script("ppo_unimodal.py", *cli_args, "--output-dir", str(tmp_path), check=False)
+    assert_one_line_error(result, fragment)
+    assert not any(tmp_path.iterdir())
+
+
+def test_an_id_whose_package_is_missing_is_one_line(tmp_path):
+    gym.register("NeedsAMissingPackage-v0", entry_point="no_such_package.envs:Env")
+    try:
+        with pytest.raises(ppo.UsageError, match="'NeedsAMissingPackage-v0': No module named 'no_such_package'"):
+            ppo.train(ppo.Args(**TINY | dict(env_id="NeedsAMissingPackage-v0", output_dir=str(tmp_path))))
+    finally:
+        del gym.registry["NeedsAMissingPackage-v0"]
 
 
 def test_cuda_without_a_device_says_so_and_records_the_cpu(tmp_path, capsys):
@@ -155,10 +280,10 @@ def test_cuda_without_a_device_says_so_and_records_the_cpu(tmp_path, capsys):
         ({"hidden_size": 0}, "--hidden-size must be positive"),
         ({"num_minibatches": 64}, "minibatches of at least 2 samples"),
         ({"num_minibatches": 5}, "must divide the rollout"),
-        ({"total_timesteps": 10}, "below one rollout"),
+        ({"total_timesteps": 10}, "a rollout (64 steps) must have at least 2 and at most --total-timesteps"),
         ({"eval_every": -1}, "--eval-every must not be negative"),
         ({"num_bins": 1}, "--num-bins must be at least 2"),
-        ({"policy": "beta", "tau": 2.0}, "--tau applies to the gibbs and unimodal heads"),
+        ({"policy": "beta", "tau": 2.0}, "--tau and --learn-tau apply to the gibbs and unimodal heads, not to beta"),
         ({"learn_tau": True, "tau": 3.5}, "strictly between"),
         ({"env_id": "NoSuchEnv-v0"}, "cannot make environment"),
         ({"env_id": "CartPole-v1"}, "the heads need a bounded Box"),
@@ -175,6 +300,28 @@ def test_cuda_without_a_device_says_so_and_records_the_cpu(tmp_path, capsys):
         ({"ent_coef": float("nan")}, "--ent-coef must be a finite number (got nan)"),
         ({"min_std": 0.3}, "--min-std applies to the gaussian heads and lies in [0, 1) (got 0.3)"),
         ({"policy": "gaussian", "min_std": 1.0}, "--min-std applies to the gaussian heads"),
+        # the paper's own ids (mujoco-py), an id whose module is missing
+        ({"env_id": "Hopper-v3"}, "Hopper-v3 needs mujoco-py (unmaintained); Hopper-v4 is the same model on the"),
+        ({"env_id": "Walker2d-v2"}, "use Walker2d-v4"),
+        ({"env_id": "nosuchmodule:Hopper-v4"}, "cannot make environment 'nosuchmodule:Hopper-v4': No module named"),
+        # a run folder inside --output-dir, never outside it
+        ({"run_name": "../x"}, "--run-name must name a folder in --output-dir, without '/' or '..' (got '../x')"),
+        ({"run_name": "/tmp/x"}, "--run-name must name a folder in --output-dir"),
+        ({"run_name": ".."}, "--run-name must name a folder in --output-dir"),
+        ({"resume": ""}, "cannot read checkpoint ''"),
+        # sizes far above any use fail here, not out of memory (or in math.expm1) later
+        ({"num_bins": 1420}, "--num-bins must be at least 2 and at most 1000 for this head (got 1420)"),
+        ({"num_bins": 101, "unimodal_variant": "released"}, "at most 100 for this head (got 101)"),
+        ({"num_bins": 101, "unimodal_variant": "paper"}, "at most 100 for this head (got 101)"),
+        ({"hidden_size": 1_000_000}, "--hidden-size must be positive and at most 4096 (got 1000000)"),
+        ({"value_hidden_size": 5000}, "--value-hidden-size must be positive and at most 4096"),
+        ({"num_envs": 100_000}, "--num-envs must be positive and at most 256 (got 100000)"),
+        ({"num_steps": 1, "total_timesteps": 1, "num_minibatches": 1}, "a rollout (1 steps) must have at least 2"),
+        # positive in float64, but 0 or infinite in the float32 the head computes in
+        ({"tau": 1e-300}, "--tau must lie in [0.001, 1000] (got 1e-300)"),
+        ({"tau": 1e300}, "--tau must lie in [0.001, 1000] (got 1e+300)"),
+        ({"learn_tau": True, "tau_max": 1e300}, "within [0.001, 1000]"),
+        ({"learn_tau": True, "tau": 2.0, "tau_min": 1e-300}, "within [0.001, 1000]"),
     ],
 )
 def test_bad_input_is_a_usage_error(tmp_path, settings, fragment):
@@ -195,7 +342,7 @@ def test_a_resumed_run_keeps_its_settings_and_takes_only_budget_logging_and_savi
     train_in_process(ppo, tmp_path, save_model=True, **TINY)  # num_minibatches 4, update_epochs 2, 128 steps
     checkpoint = str(tmp_path / "run" / "checkpoint.pt")
     result = run_script("ppo_unimodal.py", "--resume", checkpoint, "--num-minibatches", "8", check=False)
-    assert_one_line_error(result, "continues with its own settings; it was saved with --num-minibatches 4 (given 8)")
+    assert_one_line_error(result, "keeps its own settings; it was saved with --num-minibatches 4 (given 8)")
     result = run_script("ppo_unimodal.py", "--resume", checkpoint, "--no-anneal-lr", check=False)
     assert_one_line_error(result, "--anneal-lr True (given False)")
     run_script("ppo_unimodal.py", "--resume", checkpoint, "--total-timesteps", "256", "--eval-every", "1")
@@ -203,7 +350,7 @@ def test_a_resumed_run_keeps_its_settings_and_takes_only_budget_logging_and_savi
     assert resumed["num_minibatches"] == 4 and resumed["update_epochs"] == 2 and resumed["num_steps"] == 64
     assert resumed["total_timesteps"] == 256 and resumed["eval_every"] == 1 and resumed["save_model"]
     result = run_script("ppo_unimodal.py", "--resume", checkpoint, check=False)  # its own budget: already done
-    assert_one_line_error(result, "--total-timesteps 256 is not beyond the checkpoint's step 256")
+    assert_one_line_error(result, "is finished at step 256: to train on, give a --total-timesteps beyond it")
 
 
 def test_resume_and_eval_checkpoint_together_is_one_line(tmp_path):
@@ -227,14 +374,23 @@ def test_checkpoints_that_cannot_continue_are_refused(tmp_path):
     refusals = [
         ({"policy": "unimodal"}, "other settings: --policy gaussian (given unimodal)"),
         ({"policy": "gaussian", "num_steps": 32}, "--num-steps 64 (given 32)"),
-        ({"policy": "gaussian", "total_timesteps": 128}, "not beyond the checkpoint's step 128"),
+        ({"policy": "gaussian", "total_timesteps": 128}, "is finished at step 128"),
+        ({"policy": "gaussian", "total_timesteps": 64}, "at step 128: to train on, give a --total-timesteps beyond it"),
     ]
     for settings, fragment in refusals:
         with pytest.raises(ppo.UsageError, match=fragment.replace("(", r"\(").replace(")", r"\)")):
             ppo.train(ppo.Args(**(TINY | dict(resume=checkpoint, total_timesteps=256) | settings)))
     torch.save({"algorithm": "trpo", "args": {}}, tmp_path / "trpo.pt")
-    with pytest.raises(ppo.UsageError, match="not a checkpoint of ppo_unimodal.py"):
+    with pytest.raises(ppo.UsageError, match=re.escape("is not a (complete) checkpoint of ppo_unimodal.py")):
         ppo.load_checkpoint(str(tmp_path / "trpo.pt"))
+    # a loadable checkpoint of this script with a part missing: one line (no KeyError), to resume or to evaluate
+    saved = torch.load(checkpoint, weights_only=False)
+    del saved["normalizer"]
+    torch.save(saved, tmp_path / "incomplete.pt")
+    result = run_script("ppo_unimodal.py", "--eval-checkpoint", str(tmp_path / "incomplete.pt"), check=False)
+    assert_one_line_error(result, "is not a (complete) checkpoint of ppo_unimodal.py")
+    with pytest.raises(ppo.UsageError, match=re.escape("is not a (complete) checkpoint")):
+        ppo.train(ppo.Args(**(TINY | dict(resume=str(tmp_path / "incomplete.pt"), total_timesteps=256))))
 
 
 def test_a_failed_save_keeps_the_previous_checkpoint(tmp_path, monkeypatch):

@@ -391,7 +391,7 @@ def test_resume_continues_from_the_checkpoint(tmp_path, monkeypatch, capsys):
 
     trpo.evaluate_checkpoint(trpo.Args(eval_checkpoint=str(path), final_eval_episodes=1))
     assert "Hopper-v4 unimodal after 256 steps" in capsys.readouterr().out
-    with pytest.raises(trpo.UsageError, match="is not beyond the checkpoint's step 256"):
+    with pytest.raises(trpo.UsageError, match="is finished at step 256: to train on, give a --total-timesteps beyond"):
         trpo.train(trpo.Args(**settings, total_timesteps=256, resume=str(path)))
 
 
@@ -417,8 +417,10 @@ def check_one_line(error: pytest.ExceptionInfo) -> None:
         ({"critic_minibatch_size": 4096}, "--critic-minibatch-size must lie between 1 and the rollout of 1024"),
         ({"line_search_kl_factor": 0.0}, "--line-search-kl-factor must be positive"),
         ({"num_steps": 64, "critic_minibatch_size": 65}, "--critic-minibatch-size must lie between 1 and the rollout of 64"),
-        ({"total_timesteps": 10}, "is below one rollout"),
-        ({"policy": "gaussian", "tau": 2.0}, "--tau applies to the gibbs and unimodal heads"),
+        ({"total_timesteps": 10}, "a rollout (1024 steps) must have at least 2 and at most --total-timesteps"),
+        # one sample: its advantages have no spread to normalize by
+        ({"num_steps": 1, "total_timesteps": 1, "critic_minibatch_size": 1}, "rollout (1 steps) must have at least 2"),
+        ({"policy": "gaussian", "tau": 2.0}, "--tau and --learn-tau apply to the gibbs and unimodal heads"),
     ],
 )  # fmt: skip
 def test_bad_trpo_settings_are_refused(settings, message):
@@ -432,7 +434,9 @@ def test_bad_trpo_settings_are_refused(settings, message):
     [
         ({"env_id": "NoSuchEnv-v0"}, "cannot make environment 'NoSuchEnv-v0'"),
         ({"env_id": "CartPole-v1"}, "the heads need a bounded Box"),
+        ({"env_id": "Humanoid-v3"}, "Humanoid-v4 is the same model on the maintained mujoco bindings"),
         ({"resume": "missing.pt"}, "cannot read checkpoint 'missing.pt'"),
+        ({"num_envs": 300}, "--num-envs must be positive and at most 256 (got 300)"),
     ],
 )
 def test_bad_input_stops_train_before_it_runs(settings, message, tmp_path):
@@ -450,7 +454,7 @@ def test_cli_prints_one_line_and_exits_2(tmp_path):
 def test_ppo_checkpoint_is_refused(tmp_path):
     path = tmp_path / "ppo.pt"
     torch.save({"algorithm": "ppo", "args": {}}, path)
-    with pytest.raises(trpo.UsageError, match=re.escape("is not a checkpoint of trpo_unimodal.py")):
+    with pytest.raises(trpo.UsageError, match=re.escape("is not a (complete) checkpoint of trpo_unimodal.py")):
         trpo.load_checkpoint(str(path))
 
 

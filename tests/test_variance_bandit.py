@@ -188,11 +188,30 @@ def test_quick_run_writes_its_outputs(tmp_path, capsys):
     "change",
     [dict(num_bins=(1,)), dict(num_inits=0), dict(sigmas=(0.1, -0.2)), dict(mc_inits=3, num_inits=2),
      dict(unimodal_tau=0.0), dict(learning_rate=-1.0), dict(train_steps=(0,)), dict(mc_samples=150),
-     dict(reward_peak=float("nan")), dict(constant_reward=float("inf")), dict(heads=()), dict(sigmas=(float("inf"),))],
+     dict(reward_peak=float("nan")), dict(constant_reward=float("inf")), dict(heads=()), dict(sigmas=(float("inf"),)),
+     dict(sigmas=()), dict(seed=2**64), dict(seed=-1), dict(constant_reward=0.0)],
 )  # fmt: skip
 def test_bad_input_is_refused(change):
     with pytest.raises(vb.UsageError):
         vb.Args(**change)
+
+
+def test_a_head_given_twice_is_one_column():
+    assert vb.Args(heads=("gibbs", "ordinal", "gibbs")).heads == ("gibbs", "ordinal")
+
+
+@pytest.mark.parametrize(
+    ("cli_args", "message"),
+    [
+        (["--seed", str(2**64)], f"--seed must lie in [0, 2**32) (got {2**64})"),
+        (["--constant-reward", "0", "--heads", "gibbs", "--sigmas"], "--constant-reward must not be 0"),
+    ],
+)
+def test_what_failed_after_measuring_is_one_line_before_anything_is_written(tmp_path, cli_args, message):
+    command = [sys.executable, str(ROOT / "variance_bandit.py"), *cli_args, "--output-dir", str(tmp_path / "out")]
+    result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2 and len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert result.stderr.startswith(f"error: {message}") and not (tmp_path / "out").exists()
 
 
 def test_bad_input_gives_one_line(tmp_path):
