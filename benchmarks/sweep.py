@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import shutil
 import signal
 import subprocess
 import sys
@@ -347,6 +348,20 @@ def stop_runs(signum, frame) -> None:
         process.terminate()
 
 
+def train(cell: Cell, run_dir: Path, log: Path) -> int:
+    """Start (or continue) the run's training process and wait for it; its exit status."""
+    if run_dir.exists() and not (run_dir / "checkpoint.pt").exists():
+        shutil.rmtree(run_dir)  # stopped before its first checkpoint: nothing to continue, and a script
+        # refuses to start a run in a folder that holds another run's logs
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "a") as output:  # a continued run's log follows the log of its earlier part
+        process = subprocess.Popen(cell.command(), cwd=ROOT, stdout=output, stderr=subprocess.STDOUT)
+        running.add(process)
+        process.wait()
+        running.discard(process)
+    return process.returncode
+
+
 def run_cell(cell: Cell) -> str:
     if record_path(cell).exists():
         return f"skip {cell.run_id} (recorded)"
@@ -354,19 +369,16 @@ def run_cell(cell: Cell) -> str:
         return f"not started {cell.run_id} (the sweep is stopping)"
     start = time.time()
     unpack_unfinished(cell)
-    log = RUNS / f"{cell.run_id}.log"
-    log.parent.mkdir(parents=True, exist_ok=True)
-    with open(log, "a") as output:  # a continued run's log follows the log of its earlier part
-        process = subprocess.Popen(cell.command(), cwd=ROOT, stdout=output, stderr=subprocess.STDOUT)
-        running.add(process)
-        process.wait()
-        running.discard(process)
-    if process.returncode in (130, 143):  # Ctrl-C or SIGTERM: the run saved a checkpoint
-        return f"stopped {cell.run_id} at its last checkpoint (the next sweep continues it)"
-    if process.returncode != 0:
-        return f"FAILED {cell.run_id} (exit {process.returncode}, see {log})"
-    run_dir = RUNS / cell.run_id
-    summary = json.loads((run_dir / "summary.json").read_text())
+    run_dir, log = RUNS / cell.run_id, RUNS / f"{cell.run_id}.log"
+    summary = run_dir / "summary.json"
+    # a summary of the cell's budget: the run finished and only its record is missing
+    if not (summary.exists() and json.loads(summary.read_text())["args"]["total_timesteps"] == cell.total_timesteps):
+        returncode = train(cell, run_dir, log)
+        if returncode in (130, 143):  # Ctrl-C or SIGTERM: the run saved a checkpoint
+            return f"stopped {cell.run_id} at its last checkpoint (the next sweep continues it)"
+        if returncode != 0:
+            return f"FAILED {cell.run_id} (exit {returncode}, see {log})"
+    summary = json.loads(summary.read_text())
     scalars = read_scalars(run_dir)
     record = {
         "cell": cell.__dict__,

@@ -191,3 +191,23 @@ def test_the_acktr_group_runs_every_k_of_the_paper_beside_the_gaussian():
             "gaussian", "unimodal (poisson), K 9", "unimodal (poisson)", "unimodal (poisson), K 15"}  # fmt: skip
     nine = next(cell for cell in cells if cell.num_bins == 9)
     assert nine.command()[nine.command().index("--num-bins") + 1] == "9" and "__K9__" in nine.run_id
+
+
+def test_a_run_stopped_before_its_first_checkpoint_starts_again_and_a_finished_one_is_only_recorded(
+    sandbox, monkeypatch
+):
+    cell = sweep.Cell("test", "ppo", "InvertedPendulum-v4", "gaussian", 1, 2048)
+    command = sweep.Cell.command
+    monkeypatch.setattr(sweep.Cell, "command", lambda self: command(self) + ["--num-steps", "1024", "--final-eval-episodes", "2"])  # fmt: skip
+    run_dir = sandbox / "runs" / cell.run_id
+    run_dir.mkdir(parents=True)
+    (run_dir / "events.out.tfevents.0.stale").write_bytes(b"")  # the logs of a run killed before it saved
+    assert sweep.run_cell(cell).startswith("done")
+    assert not (run_dir / "events.out.tfevents.0.stale").exists()
+    # killed after the run finished, before its record was written: the next sweep only writes the record
+    record = json.loads(sweep.record_path(cell).read_text())
+    sweep.record_path(cell).unlink()
+    log = (sandbox / "runs" / f"{cell.run_id}.log").read_text()
+    assert sweep.run_cell(cell).startswith("done")
+    assert (sandbox / "runs" / f"{cell.run_id}.log").read_text() == log, "it trained again"
+    assert json.loads(sweep.record_path(cell).read_text())["final_eval_mean"] == record["final_eval_mean"]
