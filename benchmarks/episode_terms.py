@@ -16,6 +16,11 @@ the simulator, and on Humanoid it grows into another episode (TRPO Humanoid-v4 g
 the trpo-humanoid group: 2884.0 recorded, 2444.2 replayed; the same weights put back into one
 vector give 2884.0 again).
 
+For a discrete head each episode also gets `action_std`: the standard deviation of the action the
+policy samples (in [-1, 1] units, exact from its bin probabilities), per dimension, averaged over
+the dimensions and the episode's states. It measures how wide the head stays, in the units of a
+gaussian's std (a floor for `--min-std` is chosen from it).
+
 With --sampled the same episodes are played with actions drawn from the policy, as in training.
 The training return (`episodic_return` in a record) is that stochastic policy's; the evaluations
 are of its mean or modal bin, and the two can differ by more than the seeds do.
@@ -82,6 +87,10 @@ def episode_terms(path: str, episodes: int, sampled: bool = False) -> tuple[str,
                 dist = agent.distribution(obs_tensor)
                 sample = dist.sample() if sampled else agent.head.deterministic(dist)
                 action = agent.head.to_unit_action(sample)[0].numpy()
+            if isinstance(agent.head, script.DiscreteHead):
+                probs, values = dist.base_dist.probs[0], agent.head.bin_values
+                variance = (probs * values**2).sum(-1) - (probs * values).sum(-1) ** 2
+                row["action_std"] += float(variance.clamp(min=0).sqrt().mean())
             obs, reward, terminated, truncated, info = env.step(action)
             row["return"] += float(reward)
             row["length"] += 1
@@ -89,6 +98,8 @@ def episode_terms(path: str, episodes: int, sampled: bool = False) -> tuple[str,
                 if term.startswith("reward_"):
                     row[term.removeprefix("reward_")] += float(value)
             done = terminated or truncated
+        if "action_std" in row:
+            row["action_std"] /= row["length"]  # a mean over the states, where the other terms are sums
         rows.append(dict(row))
     label = f"{checkpoint['algorithm']} {saved.env_id} {saved.policy} s{saved.seed} at {checkpoint['global_step']}"
     label += " (sampled actions)" if sampled else ""

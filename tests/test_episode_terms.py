@@ -24,7 +24,9 @@ def test_the_replay_is_the_final_evaluation_and_its_terms_add_up(tmp_path):
     assert label == "trpo Ant-v4 unimodal s1 at 128"
     assert np.mean([row["return"] for row in rows]) == pytest.approx(summary["final_eval_mean"], abs=1e-9)
     for row in rows:  # Ant-v4's reward: forward progress + control cost + the alive bonus, nothing else
-        assert set(row) == {"return", "length", "forward", "ctrl", "survive"}
+        assert set(row) == {"return", "length", "forward", "ctrl", "survive", "action_std"}
+        # the head starts centred (rate 5.5, tau 2.5, K 11: std 0.533) and 2 small steps barely move it
+        assert row["action_std"] == pytest.approx(0.533, abs=0.02)
         assert row["forward"] + row["ctrl"] + row["survive"] == pytest.approx(row["return"], rel=1e-9, abs=1e-9)
         assert row["survive"] == row["length"]  # 1 per step alive
 
