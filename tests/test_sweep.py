@@ -4,8 +4,12 @@ reads them)."""
 import importlib.util
 import json
 import shutil
+import signal
 import subprocess
 import sys
+import threading
+import time
+from dataclasses import replace
 
 import pytest
 from conftest import ROOT
@@ -211,3 +215,22 @@ def test_a_run_stopped_before_its_first_checkpoint_starts_again_and_a_finished_o
     assert sweep.run_cell(cell).startswith("done")
     assert (sandbox / "runs" / f"{cell.run_id}.log").read_text() == log, "it trained again"
     assert json.loads(sweep.record_path(cell).read_text())["final_eval_mean"] == record["final_eval_mean"]
+
+
+def test_sigterm_to_a_sweep_stops_its_runs_at_a_checkpoint_and_starts_no_other(sandbox, monkeypatch):
+    monkeypatch.setattr(sweep, "stopping", threading.Event())  # the module's own is left as it was
+    cell = sweep.Cell("test", "ppo", "InvertedPendulum-v4", "gaussian", 1, 1_000_000)
+    command = sweep.Cell.command
+    monkeypatch.setattr(sweep.Cell, "command", lambda self: command(self) + ["--num-steps", "256"])
+    messages = []
+    worker = threading.Thread(target=lambda: messages.append(sweep.run_cell(cell)))
+    worker.start()
+    log = sandbox / "runs" / f"{cell.run_id}.log"
+    deadline = time.time() + 120
+    while not (log.exists() and "iter" in log.read_text()) and time.time() < deadline:
+        time.sleep(0.2)
+    sweep.stop_runs(signal.SIGTERM, None)  # what SLURM's warning or a plain kill delivers to the sweep
+    worker.join(120)
+    assert messages and messages[0].startswith("stopped"), (messages, log.read_text()[-1000:])
+    assert (sandbox / "runs" / cell.run_id / "checkpoint.pt").exists()
+    assert sweep.run_cell(replace(cell, seed=2)).startswith("not started")
