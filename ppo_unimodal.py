@@ -908,9 +908,8 @@ def restore(checkpoint: dict, agent: Agent, normalizer: Normalizer) -> tuple[int
 
 @dataclass
 class Run:
-    """What a run keeps from its start to its end besides the training loop's own variables: what it
-    evaluates and saves, where it writes, what its logs remember between iterations. The first Ctrl-C or
-    SIGTERM sets stop_signal: the run saves and stops after that iteration (in its final evaluation: at once)."""
+    """What a run keeps besides the loop's variables: what it evaluates and saves, where it writes, what its logs
+    remember. A first Ctrl-C or SIGTERM sets stop_signal: save, stop after the iteration (final evaluation: at once)."""
 
     args: object
     agent: Agent
@@ -938,6 +937,8 @@ class Run:
             path = os.path.join(self.dir, "checkpoint.pt")
             last = f"the last checkpoint is {path} (continue with --resume {path})" if os.path.exists(path) else ""
             raise KeyboardInterrupt(f"stopped without saving; {last or 'this run wrote no checkpoint'}")
+        if self.stop_signal is not None:  # a repeated SIGTERM (SLURM signals every process of a job): being handled
+            return
         self.stop_signal = signum
         if self.final_step is not None:  # its result is not saved: stop at once, the resumed run evaluates again
             save_checkpoint(self, self.num_iterations, self.final_step)
@@ -1084,8 +1085,7 @@ def evaluate_checkpoint(args, argv: list[str] = ()) -> None:
 
 
 def main(train) -> None:
-    """Parse the command line and train (or only evaluate). Bad input ends with one line and
-    status 2, a non-finite loss with status 1, a second Ctrl-C with status 130."""
+    """Parse the command line, train or evaluate: status 2 on bad input, 1 on a non-finite loss, 130 on Ctrl-C twice."""
     args, argv = tyro.cli(Args), sys.argv[1:]
     try:
         if args.eval_checkpoint is not None:

@@ -132,13 +132,18 @@ def test_a_signal_saves_a_checkpoint_that_loads(tmp_path, signum):
     assert "Hopper-v4 unimodal after" in result.stdout
 
 
-@pytest.mark.parametrize("where", ["last iteration", "final evaluation"])
+@pytest.mark.parametrize("where", ["last iteration", "final evaluation", "final evaluation, twice"])
 def test_a_run_stopped_at_its_end_is_finished_by_its_resume(tmp_path, monkeypatch, capsys, where):
-    """SIGTERM in the last iteration, or in the middle of the final evaluation: the run stops with a
-    checkpoint at its last step and no summary.json; resumed with the same budget it evaluates and
-    writes its summary (the returns of a run never stopped), and resumed once more it says it is finished."""
+    """SIGTERM in the last iteration, or in the middle of the final evaluation (once, or again while it
+    saves, as SLURM signals every process of a job): the run stops with a checkpoint at its last step
+    and no summary.json; resumed with the same budget it evaluates and writes its summary (the returns
+    of a run never stopped), and resumed once more it says it is finished."""
     whole = train_in_process(ppo, tmp_path, "whole", **TINY | dict(final_eval_episodes=2))
-    end_iteration, evaluate = ppo.end_iteration, ppo.evaluate
+    end_iteration, evaluate, save_checkpoint = ppo.end_iteration, ppo.evaluate, ppo.save_checkpoint
+
+    def saved_while_signalled_again(run, iteration, global_step):
+        os.kill(os.getpid(), signal.SIGTERM)
+        save_checkpoint(run, iteration, global_step)
 
     def last_iteration_signalled(run, batch, episodes, scalars, iteration, global_step):
         if iteration == run.num_iterations:
@@ -154,6 +159,8 @@ def test_a_run_stopped_at_its_end_is_finished_by_its_resume(tmp_path, monkeypatc
         monkeypatch.setattr(ppo, "end_iteration", last_iteration_signalled)
     else:
         monkeypatch.setattr(ppo, "evaluate", evaluation_signalled)
+    if where.endswith("twice"):
+        monkeypatch.setattr(ppo, "save_checkpoint", saved_while_signalled_again)
     with pytest.raises(SystemExit) as stop:
         train_in_process(ppo, tmp_path, **TINY | dict(final_eval_episodes=2))
     monkeypatch.undo()
