@@ -169,8 +169,9 @@ def across_tasks(cells: list[sweep.Cell], records: dict, metric: str) -> dict[tu
                 if len(seeds) == len(sweep.SEEDS)}  # fmt: skip
     estimates: dict[tuple[str, int], dict[str, dict]] = {}
     for script, steps, head in dict.fromkeys(key[:3] for key in complete):
+        # scores are normalized by the gaussian's mean: only tasks where every gaussian seed scored above 0
         tasks = [key[3] for key in complete if key[:3] == (script, steps, "gaussian")
-                 and (script, steps, head, key[3]) in complete]  # fmt: skip
+                 and (script, steps, head, key[3]) in complete and min(complete[key]) > 0]  # fmt: skip
         if head == "gaussian" or len(tasks) < AGGREGATE_MIN_TASKS:
             continue
         head_scores = np.array([complete[script, steps, head, env] for env in tasks]).T
@@ -208,7 +209,8 @@ def across_tasks_lines(cells: list[sweep.Cell], records: dict) -> list[str]:
         "",
         f"Per script and budget, over the tasks (envs) where a head's row and the gaussian's both have records of seeds {seeds}",
         f"(at least {AGGREGATE_MIN_TASKS} tasks). Only the rows with the script's defaults: rows with other settings, environments,",
-        "value loss or Fisher batch, and the library's PPO, are never pooled with them.",
+        "value loss or Fisher batch, and the library's PPO, are never pooled with them. A task counts only where",
+        "every gaussian seed scored above 0 (the scores are divided by the gaussian's mean).",
         "P(head > gaussian): the probability of improvement, the chance that a run of the head beats a run of the",
         "gaussian on a task (Mann-Whitney U over their seed pairs), averaged over the tasks; 0.5 is no difference.",
         "IQM: the interquartile mean (the mean of the middle 50 %) of the head's runs on all the tasks, each divided",
@@ -324,7 +326,7 @@ def aggregate(cells: list[sweep.Cell]) -> None:
             rate = f"{np.mean(speed):.0f}" if speed else "-"
             last = [record["episodic_return"][-1][1] for record in done if record["episodic_return"]]
             training = f"{np.mean(last):.0f}" if last else "-"
-            k = num_bins if label.split()[0] in sweep.DISCRETE_HEADS else "-"
+            k = num_bins if row_cells[0].policy in sweep.DISCRETE_HEADS else "-"
             code = ", ".join(sorted({record.get("commit", "earlier") for record in done})) or "-"
             lines.append(
                 f"| {script} | {env_id} | {label} | {k} | {steps:,} | {len(done)}/{len(row_cells)} | {result} | {per_seed} | {paper_metric} | {training} | {rate} | {code} |"

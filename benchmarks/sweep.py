@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import shlex
 import shutil
 import signal
 import subprocess
@@ -249,7 +250,7 @@ class Args:
         default_factory=lambda: ["ppo-heads", "trpo-acktr", "unimodal-variants", "ppo-humanoid", "ppo-num-envs",
                                  "inverted-pendulum", "humanoid-3m", "baseline-hopper", "baseline-more",
                                  "trpo-humanoid", "humanoidstandup", "humanoid-10m", "discrete-gaussian",
-                                 "humanoid-10m-released+humanoid-10m-paper"]
+                                 "humanoid-10m-released+humanoid-10m-paper", "acktr-paper"]
     )  # fmt: skip
     """groups of the grid to run, in this order; groups joined by "+" (a+b) run seed-major together"""
     workers: int = 2
@@ -260,8 +261,8 @@ class Args:
     """only rewrite RESULTS.md and the plots from the records"""
     slurm: str | None = None
     """write a SLURM array script for the selected groups to this path and exit"""
-    run_index: int | None = None
-    """internal (SLURM array task): run the run with this index of the selected groups (--list-runs)"""
+    run_id: str | None = None
+    """internal (SLURM array task): run the run with this id of the selected groups (--list-runs)"""
     max_runs: int | None = None
     """stop starting new runs after this many (for a sweep spread over several sessions)"""
     pack_unfinished: bool = False
@@ -357,6 +358,8 @@ def train(cell: Cell, run_dir: Path, log: Path) -> int:
     with open(log, "a") as output:  # a continued run's log follows the log of its earlier part
         process = subprocess.Popen(cell.command(), cwd=ROOT, stdout=output, stderr=subprocess.STDOUT)
         running.add(process)
+        if stopping.is_set():  # the sweep was told to stop while this run was starting
+            process.terminate()
         process.wait()
         running.discard(process)
     return process.returncode
@@ -374,7 +377,7 @@ def run_cell(cell: Cell) -> str:
     # a summary of the cell's budget: the run finished and only its record is missing
     if not (summary.exists() and json.loads(summary.read_text())["args"]["total_timesteps"] == cell.total_timesteps):
         returncode = train(cell, run_dir, log)
-        if returncode in (130, 143):  # Ctrl-C or SIGTERM: the run saved a checkpoint
+        if returncode in (130, 143, -2, -15):  # Ctrl-C or SIGTERM: the run saved a checkpoint, if it had begun
             return f"stopped {cell.run_id} at its last checkpoint (the next sweep continues it)"
         if returncode != 0:
             return f"FAILED {cell.run_id} (exit {returncode}, see {log})"
@@ -410,29 +413,34 @@ def run_cell(cell: Cell) -> str:
 
 
 def write_slurm(path: str, runs: list[Cell], groups: list[str]) -> None:
-    """A SLURM array script, one task per run. SLURM sends the task SIGTERM 5 minutes before its
-    time limit (--signal): the run saves its checkpoint and stops, and the task puts itself back in
-    the queue, where it continues from that checkpoint; a preempted task (--requeue) does the same."""
-    selection = " ".join(groups)
+    """A SLURM array script, one task per run not yet recorded, named by its run id (so that a task
+    requeued after the grid changed still continues its own run). 5 minutes before a task's time
+    limit SLURM sends it USR1 (--signal): the run saves its checkpoint and stops, and the task puts
+    itself back in the queue, where it continues from that checkpoint. A preempted task (--requeue)
+    gets SIGTERM, saves and is requeued by SLURM; a cancelled one (scancel) saves and ends."""
+    todo = [cell.run_id for cell in runs if not record_path(cell).exists()]
+    selection = shlex.join(groups)
     script = f"""#!/bin/bash
 #SBATCH --job-name=unimodal-sweep
-#SBATCH --array=0-{len(runs) - 1}
+#SBATCH --array=0-{len(todo) - 1}
 #SBATCH --cpus-per-task=1
 #SBATCH --time=24:00:00
-#SBATCH --signal=B:TERM@300
+#SBATCH --signal=B:USR1@300
 #SBATCH --requeue
 #SBATCH --output={RUNS}/slurm-%A_%a.log
 #SBATCH --open-mode=append
 # One run of the grid per array task; afterwards, on any node:
 #   python benchmarks/sweep.py --groups {selection} --aggregate-only
-cd {ROOT}
-{sys.executable} benchmarks/sweep.py --groups {selection} --run-index $SLURM_ARRAY_TASK_ID &
-trap 'kill -TERM $!; wait $!; scontrol requeue "${{SLURM_ARRAY_JOB_ID}}_${{SLURM_ARRAY_TASK_ID}}"' TERM
+runs=({" ".join(todo)})
+cd {shlex.quote(str(ROOT))}
+{shlex.quote(sys.executable)} benchmarks/sweep.py --groups {selection} --run-id "${{runs[$SLURM_ARRAY_TASK_ID]}}" &
+trap 'kill -TERM $!; wait $!' TERM
+trap 'kill -TERM $!; wait $!; scontrol requeue "${{SLURM_ARRAY_JOB_ID}}_${{SLURM_ARRAY_TASK_ID}}"' USR1
 wait $!
 """
     RUNS.mkdir(parents=True, exist_ok=True)  # SLURM writes the task logs there, and does not create it
     Path(path).write_text(script)
-    print(f"wrote {path}: {len(runs)} array tasks; submit with: sbatch {path}")
+    print(f"wrote {path}: {len(todo)} array tasks ({len(runs) - len(todo)} runs recorded); submit with: sbatch {path}")
 
 
 def run_order(cells: list[Cell], groups: list[str]) -> list[Cell]:
@@ -456,41 +464,50 @@ def selected_cells(groups: list[str]) -> list[Cell]:
 def main() -> None:
     args = tyro.cli(Args)
     cells = selected_cells(args.groups)
-    runs = list({cell.run_id: cell for cell in cells}.values())  # a run shared by two groups runs once
-    signal.signal(signal.SIGTERM, stop_runs)
+    runs = {cell.run_id: cell for cell in cells}  # a run shared by two groups runs once
     if args.list_runs:
-        for index, cell in enumerate(runs):
+        for index, cell in enumerate(runs.values()):
             print(f"{index:3d} {'done ' if record_path(cell).exists() else 'todo '} {cell.run_id}")
         return
     if args.slurm:
-        write_slurm(args.slurm, runs, args.groups)
+        write_slurm(args.slurm, list(runs.values()), args.groups)
         return
     if args.pack_unfinished:
         pack_unfinished(cells)
         return
-    if args.run_index is not None:
-        print(run_cell(runs[args.run_index]), flush=True)
-        return
+    signal.signal(signal.SIGTERM, stop_runs)  # from here on runs start: a SIGTERM stops them at a checkpoint
+    if args.run_id is not None:
+        if args.run_id not in runs:
+            sys.exit(f"error: no run {args.run_id!r} in the groups {' '.join(args.groups)}")
+        print(run_cell(runs[args.run_id]), flush=True)
+        sys.exit(143 if stopping.is_set() else 0)
     if not args.aggregate_only:
-        missing = run_order([cell for cell in runs if not record_path(cell).exists()], args.groups)
+        missing = run_order([cell for cell in runs.values() if not record_path(cell).exists()], args.groups)
         todo = missing[: args.max_runs]
         recorded = len(runs) - len(missing)
         print(f"{recorded} of {len(runs)} runs recorded; starting {len(todo)} with {args.workers} workers")
         pool = ThreadPoolExecutor(args.workers)
-        futures = [pool.submit(run_cell, cell) for cell in todo]
+        futures = {pool.submit(run_cell, cell): cell for cell in todo}
         try:
             for future in as_completed(futures):
-                print(future.result(), flush=True)
+                try:
+                    print(future.result(), flush=True)
+                except Exception as error:  # noqa: BLE001 - one run's fault (say, a bad summary) stops no other
+                    print(f"FAILED {futures[future].run_id} ({type(error).__name__}: {error})", flush=True)
         except KeyboardInterrupt:
             # Ctrl-C reached the running runs too: each saves its checkpoint at the end of the
             # iteration and exits; start nothing new, and the next sweep continues them
+            stopping.set()
             print("stopping: the running runs save a checkpoint; run the sweep again to continue", flush=True)
             pool.shutdown(wait=True, cancel_futures=True)
             sys.exit(130)
         pool.shutdown()
+        if stopping.is_set():
+            sys.exit(143)
     import results  # the reading side, beside this file; it imports this one, so not at the top
 
-    results.aggregate(cells)
+    # every group's tables, not only the selected ones' (RESULTS.md is one file for the whole grid)
+    results.aggregate(selected_cells(list(dict.fromkeys(Args().groups + args.groups))))
 
 
 if __name__ == "__main__":

@@ -100,9 +100,10 @@ def test_an_array_stopped_at_its_time_limit_and_preempted_still_lands_every_reco
     run_ids = output(*sweep, "--list-runs").split()[2::3]
     runs = tmp_path / "benchmarks" / "runs"
     # each run is stopped after its first checkpoint (iteration 10 of 40): task 0 as SLURM's warning
-    # before the time limit does (SIGTERM to the batch script, --signal), task 1 by a requeue
+    # before the time limit does (USR1 to the batch script, --signal), task 1 by a requeue (SIGTERM
+    # to every process of the task, as a preemption)
     wait_for(lambda: all((runs / run_id / "checkpoint.pt").exists() for run_id in run_ids), 240, "both checkpoints")
-    subprocess.run(["scancel", "--batch", "--signal=TERM", f"{job}_0"], check=True)
+    subprocess.run(["scancel", "--batch", "--signal=USR1", f"{job}_0"], check=True)
     subprocess.run(["scontrol", "requeue", f"{job}_1"], check=True)
     wait_for(lambda: not output("squeue", "-h", "-j", job).strip(), 480, "the array to finish")
     for run_id in run_ids:
@@ -111,4 +112,5 @@ def test_an_array_stopped_at_its_time_limit_and_preempted_still_lands_every_reco
         assert (tmp_path / "benchmarks" / "records" / f"{run_id}.json").exists(), log[-2000:]
     subprocess.run(sweep + ["--aggregate-only"], cwd=tmp_path, check=True, capture_output=True)
     results = (tmp_path / "benchmarks" / "RESULTS.md").read_text()
-    assert results.count("| InvertedPendulum-v4 |") == 2 and results.count("| 81,920 | 1/1 |") == 2, results
+    for policy in ("gaussian", "unimodal (poisson)"):
+        assert f"| ppo | InvertedPendulum-v4 | {policy} | " in results and results.count("| 81,920 | 1/1 |") == 2

@@ -234,3 +234,16 @@ def test_sigterm_to_a_sweep_stops_its_runs_at_a_checkpoint_and_starts_no_other(s
     assert messages and messages[0].startswith("stopped"), (messages, log.read_text()[-1000:])
     assert (sandbox / "runs" / cell.run_id / "checkpoint.pt").exists()
     assert sweep.run_cell(replace(cell, seed=2)).startswith("not started")
+
+
+def test_the_slurm_script_names_each_task_by_the_run_it_continues(sandbox, tmp_path):
+    runs = [sweep.Cell("cluster-smoke", "ppo", "InvertedPendulum-v4", policy, 1, 81_920) for policy in ("gaussian", "unimodal")]  # fmt: skip
+    (sandbox / "records").mkdir()
+    sweep.record_path(runs[0]).write_text("{}")  # recorded: no task for it
+    sweep.write_slurm(str(tmp_path / "smoke.sbatch"), runs, ["cluster-smoke"])
+    script = (tmp_path / "smoke.sbatch").read_text()
+    assert "#SBATCH --array=0-0" in script and f"runs=({runs[1].run_id})" in script
+    assert '--run-id "${runs[$SLURM_ARRAY_TASK_ID]}"' in script
+    # the warning before the time limit (USR1) requeues the task; SIGTERM (scancel, preemption) only stops the run
+    assert "#SBATCH --signal=B:USR1@300" in script and "#SBATCH --requeue" in script
+    assert "trap 'kill -TERM $!; wait $!' TERM" in script and "scontrol requeue" in script.split("' TERM")[1]
