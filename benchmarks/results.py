@@ -65,6 +65,19 @@ COMPARISONS = {
 }
 
 
+# a budget read inside the longer runs of a group: with a constant learning rate a run's first 3M
+# steps are what a 3M run with its settings would do, so its 10M rows are also read at 3M (on the
+# paper's metric up to there) against the 3M rows of the grid
+READ_INSIDE = {"humanoid-10m-released": 3_000_000, "humanoid-10m-paper": 3_000_000}
+
+
+def read_inside(record: dict, steps: int) -> dict | None:
+    """A record as if its run had ended at `steps`: the last 20 evaluations at or before it (None
+    where the record keeps fewer), and no final return."""
+    evaluations = [value for step, value in record.get("evaluations", []) if step <= steps]
+    return {"final_eval_mean": None, "last_evaluations": evaluations[-20:]} if len(evaluations) >= 20 else None
+
+
 def load_records() -> list[dict]:
     """The records of the sweep's runs: the JSON files of records/ itself (its sub-folders, such as
     replays/ or earlier-code/, hold other records)."""
@@ -109,7 +122,8 @@ def cells_read_together(group: str, cells: list[sweep.Cell]) -> list[sweep.Cell]
     env, budget and seeds (each run once: a run shared by two groups is one record)."""
     own = [cell for cell in cells if cell.group == group]
     labels = {label for pair in COMPARISONS.get(group, ()) for label in pair}
-    keys = {(cell.script, cell.env_id, cell.total_timesteps, cell.seed) for cell in own}
+    budgets = {cell.total_timesteps for cell in own} | ({READ_INSIDE[group]} if group in READ_INSIDE else set())
+    keys = {(cell.script, cell.env_id, steps, cell.seed) for cell in own for steps in budgets}
     others = [cell for cell in sweep.grid() if cell.label in labels
               and (cell.script, cell.env_id, cell.total_timesteps, cell.seed) in keys]  # fmt: skip
     return list({cell.run_id: cell for cell in own + others}.values())
@@ -117,21 +131,30 @@ def cells_read_together(group: str, cells: list[sweep.Cell]) -> list[sweep.Cell]
 
 def difference_lines(group: str, cells: list[sweep.Cell], records: dict) -> list[str]:
     """The group's comparisons (COMPARISONS), per env and budget, on the final return and on the
-    mean of the last 20 evaluations (where every record of both rows keeps them)."""
+    mean of the last 20 evaluations (where every record of both rows keeps them); and at a budget
+    read inside the group's longer runs (READ_INSIDE), their rows marked so."""
     values: dict[tuple, list[dict]] = {}
+    own = [cell for cell in cells if cell.group == group]
+    inside = READ_INSIDE.get(group)
     for cell in cells_read_together(group, cells):
         if cell.run_id in records:
             values.setdefault((cell.env_id, cell.total_timesteps, cell.label), []).append(records[cell.run_id])
+            if cell in own and inside and (early := read_inside(records[cell.run_id], inside)):
+                values.setdefault((cell.env_id, inside, cell.label), []).append(early)
     lines = ["| env | steps | row | against | metric | difference of means | Welch t | permutation p "
              "| 95 % bootstrap interval |", "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
-    for env_id, steps in dict.fromkeys((cell.env_id, cell.total_timesteps) for cell in cells if cell.group == group):
+    budgets = [(cell.env_id, steps) for cell in own for steps in (cell.total_timesteps, inside) if steps]
+    own_labels, longest = {cell.label for cell in own}, max((cell.total_timesteps for cell in own), default=0)
+    for env_id, steps in dict.fromkeys(budgets):
         for row, against in COMPARISONS.get(group, ()):
+            marked = [f"{label}, first {steps:,} of {longest:,}" if steps == inside and label in own_labels
+                      else label for label in (row, against)]  # fmt: skip
             for metric, value in METRICS.items():
                 a = [value(record) for record in values.get((env_id, steps, row), [])]
                 b = [value(record) for record in values.get((env_id, steps, against), [])]
                 if len(a) > 1 and len(b) > 1 and None not in a + b:
                     d = difference_of_means(a, b)
-                    lines.append(f"| {env_id} | {steps:,} | {row} ({len(a)}) | {against} ({len(b)}) | {metric} | "
+                    lines.append(f"| {env_id} | {steps:,} | {marked[0]} ({len(a)}) | {marked[1]} ({len(b)}) | {metric} | "
                                  f"{d['difference']:.0f} | {d['welch_t']:.2f} | {d['p_value']:.3f} | "
                                  f"{d['low']:.0f} to {d['high']:.0f} |")  # fmt: skip
     return lines + [""] if len(lines) > 2 else []

@@ -401,8 +401,11 @@ def run_cell(cell: Cell) -> str:
         "modal_mass": learning_curve(scalars, "head/modal_mass"),
         "tau": learning_curve(scalars, "head/tau"),
         "std": learning_curve(scalars, "head/std"),  # the gaussian heads' width, continuous or discretized
-        # the paper's metric is the mean of the last 20 evaluations: kept as logged, not binned
+        "episode_length": learning_curve(scalars, "charts/episodic_length"),
+        # the paper's metric is the mean of the last 20 evaluations: kept as logged, not binned, and
+        # every evaluation with its step, for a reading at a budget inside a longer run
         "last_evaluations": [event.value for event in scalars.get("eval/episodic_return", [])[-20:]],
+        "evaluations": [(event.step, event.value) for event in scalars.get("eval/episodic_return", [])],
         "final_head": final_scalars(scalars),
     }
     RECORDS.mkdir(parents=True, exist_ok=True)

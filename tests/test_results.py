@@ -175,13 +175,36 @@ def test_rows_with_other_settings_are_read_against_the_defaults_and_never_pooled
     together = results.cells_read_together("humanoid-10m-released", sweep.grid())
     assert {c.label for c in together} == {"gaussian, lr 1e-4 constant", "unimodal (poisson), lr 1e-4 constant",
                                            "gaussian", "unimodal (poisson)"}  # fmt: skip
-    assert {c.total_timesteps for c in together} == {10_000_000}
+    assert {c.label for c in together if c.total_timesteps == 3_000_000} == {"gaussian", "unimodal (poisson)"}
+    assert {c.total_timesteps for c in together} == {10_000_000, 3_000_000}  # read at 3M too
     write_record(sandbox, default, 600.0)
     write_record(sandbox, released, 4000.0)
     results.aggregate([default, released])
     text = (sandbox / "RESULTS.md").read_text()
     assert "| gaussian | - | 10,000,000 | 1/1 | 600 (one seed) |" in text
     assert "| gaussian, lr 1e-4 constant | - | 10,000,000 | 1/1 | 4000 (one seed) |" in text
+
+
+@statistics
+def test_the_10m_rows_are_read_at_3m_too_on_their_evaluations_up_to_it():
+    own = [cell for cell in sweep.grid() if cell.group == "humanoid-10m-released" and cell.seed in (1, 2)]
+    records = {}
+    for cell in own:  # evaluations every 20,480 steps, 3 or 5 up to 3M and 100 after it
+        level = (5.0 if cell.policy == "unimodal" else 3.0) + cell.seed / 10
+        evaluations = [(step, level if step <= 3_000_000 else 100.0) for step in range(20_480, 10_000_001, 20_480)]
+        records[cell.run_id] = {"final_eval_mean": 100.0 + cell.seed, "evaluations": evaluations,
+                                "last_evaluations": [100.0 + cell.seed] * 20}  # fmt: skip
+    for seed in (1, 2):  # the 3M gaussian with the defaults; its unimodal row has no record
+        default = sweep.Cell("humanoid-3m", "ppo", "Humanoid-v4", "gaussian", seed, 3_000_000)
+        records[default.run_id] = {"final_eval_mean": 1.0 + seed / 10, "last_evaluations": [1.0 + seed / 10] * 20}
+    lines = results.difference_lines("humanoid-10m-released", own, records)
+    first = "first 3,000,000 of 10,000,000 (2)"
+    assert any(f"| 3,000,000 | unimodal (poisson), lr 1e-4 constant, {first} | gaussian, lr 1e-4 constant, {first} "
+               "| last 20 evaluations | 2 |" in line for line in lines)  # fmt: skip
+    assert any(f"| 3,000,000 | gaussian, lr 1e-4 constant, {first} | gaussian (2) | last 20 evaluations | 2 |" in line
+               for line in lines)  # fmt: skip
+    assert not any("| 3,000,000 |" in line and "final return" in line for line in lines)  # no final return at 3M
+    assert any("| 10,000,000 | unimodal (poisson), lr 1e-4 constant (2) |" in line for line in lines)
 
 
 TASKS = ("Hopper-v4", "HalfCheetah-v4", "Walker2d-v4")

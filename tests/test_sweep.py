@@ -100,7 +100,9 @@ def test_a_run_leaves_a_record_and_is_then_skipped(sandbox, monkeypatch):
     record = json.loads(sweep.record_path(cell).read_text())
     assert record["run_id"] == cell.run_id and record["cell"]["seed"] == 1
     assert record["final_eval_mean"] > 0 and record["steps_per_second"] > 0
-    assert record["episodic_return"] and record["modal_mass"], "no learning curve in the record"
+    assert record["episodic_return"] and record["modal_mass"] and record["episode_length"], "no learning curve"
+    assert [value for _, value in record["evaluations"][-20:]] == record["last_evaluations"]
+    assert record["evaluations"][-1] == [2048, pytest.approx(record["final_eval_mean"])]  # the final one
     assert record["tau"] and record["std"] == []  # head/tau logged; head/std is the gaussian heads'
     assert "commit" in record  # the code it ran (empty outside a git checkout)
     assert 0 < record["final_head"]["head/modal_mass"] <= 1 and record["final_head"]["head/tau"] == 2.5
