@@ -1254,8 +1254,10 @@ def finish_run(run: Run, envs, global_step: int) -> dict:
                "final_eval_std": float(np.std(returns)), "final_eval_returns": returns,
                "steps_per_second": (global_step - run.start_step) / (seconds - run.eval_seconds),
                "wall_time_seconds": run.earlier_seconds + seconds}  # fmt: skip
-    with open(os.path.join(run.dir, "summary.json"), "w") as file:
+    path = os.path.join(run.dir, "summary.json")
+    with open(f"{path}.tmp", "w") as file:  # renamed when whole: a resume and the sweep read it
         json.dump(summary, file, indent=2)
+    os.replace(f"{path}.tmp", path)
     print(f"final deterministic evaluation: {summary['final_eval_mean']:.1f} +- {summary['final_eval_std']:.1f} over "
           f"{len(returns)} episodes; {summary['steps_per_second']:.0f} steps/s; run folder {run.dir}")  # fmt: skip
     for closable in (run.writer, envs, run.eval_env):

@@ -415,6 +415,24 @@ def test_a_failed_save_keeps_the_previous_checkpoint(tmp_path, monkeypatch):
     assert checkpoint.read_bytes() == before and not (tmp_path / "run" / "checkpoint.pt.tmp").exists()
 
 
+def test_a_summary_cut_short_is_never_left_for_the_resume(tmp_path, monkeypatch):
+    """summary.json appears whole or not at all: a write that fails half-way (a full disk) leaves the
+    final checkpoint and no summary, and the resume finishes the run (a torn summary would stop it,
+    and the sweep that records it, on unreadable JSON)."""
+
+    def full_disk(summary, file, **kwargs):
+        file.write("{")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(ppo.json, "dump", full_disk)
+    with pytest.raises(OSError, match="No space left on device"):
+        train_in_process(ppo, tmp_path, save_model=True, **TINY)
+    monkeypatch.undo()
+    assert not (tmp_path / "run" / "summary.json").exists()
+    summary = train_in_process(ppo, tmp_path, resume=str(tmp_path / "run" / "checkpoint.pt"), **TINY)
+    assert summary["global_step"] == 128 and json.loads((tmp_path / "run" / "summary.json").read_text()) == summary
+
+
 def test_non_finite_loss_stops_with_status_1_and_keeps_the_checkpoint(tmp_path):
     train_in_process(ppo, tmp_path, save_model=True, **TINY)
     checkpoint = tmp_path / "run" / "checkpoint.pt"
