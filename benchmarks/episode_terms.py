@@ -18,8 +18,9 @@ vector give 2884.0 again).
 
 For a discrete head each episode also gets `action_std`: the standard deviation of the action the
 policy samples (in [-1, 1] units, exact from its bin probabilities), per dimension, averaged over
-the dimensions and the episode's states. It measures how wide the head stays, in the units of a
-gaussian's std (a floor for `--min-std` is chosen from it).
+the dimensions and the episode's states; the printed line averages it over every state of the
+replay. It measures how wide the head stays, in the units of a gaussian's std (a floor for
+`--min-std` is chosen from it).
 
 With --sampled the same episodes are played with actions drawn from the policy, as in training.
 The training return (`episodic_return` in a record) is that stochastic policy's; the evaluations
@@ -121,7 +122,11 @@ def main(args: Args) -> None:
     for path in args.checkpoints:
         label, rows = episode_terms(path, args.episodes, args.sampled)
         means = {term: np.mean([row[term] for row in rows]) for term in rows[0]}
-        print(f"{label}: " + ", ".join(f"{term} {value:.1f}" for term, value in means.items())
+        if "action_std" in means:  # over every state of the replay, not per episode: the floor's definition
+            means["action_std"] = np.average(
+                [row["action_std"] for row in rows], weights=[row["length"] for row in rows]
+            )
+        print(f"{label}: " + ", ".join(f"{term} {value:.{3 if term == 'action_std' else 1}f}" for term, value in means.items())
               + f" (mean of {len(rows)} episodes; shortest {min(row['length'] for row in rows):.0f})")  # fmt: skip
         print(f"  wrote {write_replay(path, args.episodes, args.sampled, label, rows)}")
 

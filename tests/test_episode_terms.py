@@ -57,3 +57,11 @@ def test_each_replay_is_written_as_a_record_with_the_command_that_reruns_it(tmp_
     python, script, *arguments = replay["command"].split()
     assert (python, script) == ("python", "benchmarks/episode_terms.py")
     assert tyro.cli(episode_terms.Args, args=arguments) == episode_terms.Args([path], episodes=2, sampled=True)
+
+
+def test_the_printed_action_std_is_a_mean_over_every_state_of_the_replay(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(episode_terms, "REPLAYS", tmp_path / "replays")
+    rows = [{"action_std": 0.2, "length": 30.0}, {"action_std": 0.5, "length": 10.0}]  # per state: 0.275
+    monkeypatch.setattr(episode_terms, "episode_terms", lambda path, episodes, sampled: ("label", rows))
+    episode_terms.main(episode_terms.Args([str(tmp_path / "run" / "checkpoint.pt")]))
+    assert "label: action_std 0.275, length 20.0" in capsys.readouterr().out  # 0.350 if per episode
