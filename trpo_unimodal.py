@@ -1177,8 +1177,7 @@ def end_iteration(run: Run, batch: Batch, episodes: list, scalars: dict, iterati
         writer.add_scalar("charts/episodic_length", episode_length, global_step)
         run.recent_returns.append(episode_return)
     # the ETA counts evaluations too: the wall time per iteration so far, times those left
-    steps_left = (args.num_envs * args.num_steps) * (run.num_iterations - iteration)
-    eta = elapsed / (global_step - run.start_step) * steps_left
+    eta = elapsed / (global_step - run.start_step) * args.num_envs * args.num_steps * (run.num_iterations - iteration)
     recent = f"{np.mean(run.recent_returns):9.1f}" if run.recent_returns else "        -"
     last_eval = f"{run.last_eval:9.1f}" if run.last_eval is not None else "        -"
     print(f"iter {iteration:5d}/{run.num_iterations} | step {global_step:9d} | return {recent} | eval {last_eval} | "
@@ -1208,10 +1207,9 @@ def finish_run(run: Run, envs, global_step: int) -> dict:
                "final_eval_std": float(np.std(returns)), "final_eval_returns": returns,
                "steps_per_second": (global_step - run.start_step) / (seconds - run.eval_seconds),
                "wall_time_seconds": run.earlier_seconds + seconds}  # fmt: skip
-    path = os.path.join(run.dir, "summary.json")
-    with open(f"{path}.tmp", "w") as file:  # renamed when whole: a resume and the sweep read it
+    with open(os.path.join(run.dir, "summary.json.tmp"), "w") as file:
         json.dump(summary, file, indent=2)
-    os.replace(f"{path}.tmp", path)
+    os.replace(file.name, os.path.join(run.dir, "summary.json"))  # renamed when whole: a resume and the sweep read it
     print(f"final deterministic evaluation: {summary['final_eval_mean']:.1f} +- {summary['final_eval_std']:.1f} over "
           f"{len(returns)} episodes; {summary['steps_per_second']:.0f} steps/s; run folder {run.dir}")  # fmt: skip
     for closable in (run.writer, envs, run.eval_env):
