@@ -38,6 +38,7 @@ else:
 # group's comparison table and figures take them from whichever group of the grid ran them
 BASELINE_PAIRS = (("gaussian", "gaussian (library PPO)"), ("gaussian, library value loss", "gaussian (library PPO)"),
                   ("gaussian, library value loss", "gaussian"))  # fmt: skip
+FLOOR_ROW = next(cell.label for cell in sweep.grid() if cell.group == "gaussian-floor")  # "gaussian, min std .."
 COMPARISONS = {
     "baseline-hopper": BASELINE_PAIRS,
     "baseline-more": BASELINE_PAIRS,
@@ -47,6 +48,8 @@ COMPARISONS = {
         ("unimodal (poisson)", "discrete-gaussian"),
         ("unimodal (poisson)", "gaussian"),
     ),
+    # a gaussian whose width cannot collapse against the gaussian, unimodal and the discretized gaussian
+    "gaussian-floor": ((FLOOR_ROW, "gaussian"), ("unimodal (poisson)", FLOOR_ROW), (FLOOR_ROW, "discrete-gaussian")),
     # ACKTR: each K against the gaussian
     "acktr-paper": tuple((f"unimodal (poisson){k}", "gaussian") for k in (", K 9", "", ", K 15")),
     # the headline under the paper's settings and its released script's, each against the gaussian

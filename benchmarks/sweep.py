@@ -51,6 +51,10 @@ DISCRETE_HEADS = ("gibbs", "ordinal", "unimodal", "discrete-gaussian")  # the he
 SETTING_NAMES = {"learning-rate": "lr", "no-anneal-lr": "constant", "gamma": "gamma", "min-std": "min std"}
 RELEASED_SETTINGS = (("learning-rate", "1e-4"), ("no-anneal-lr", ""))  # the paper's released run script
 PAPER_SETTINGS = (("learning-rate", "2e-5"), ("no-anneal-lr", ""), ("gamma", "0.98"))  # the paper's text
+# a floor under the gaussian's std: the std of unimodal (poisson)'s sampled actions, per dimension in
+# [-1, 1] units, over the states of 10 episodes of each of its Humanoid 3M runs' final checkpoints
+# (seeds 1-3: 0.281, 0.239, 0.300; their mean 0.273, and over all their states 0.270: benchmarks/reading.md)
+FLOOR_SETTINGS = (("min-std", "0.27"),)
 
 
 @dataclass(frozen=True)
@@ -211,6 +215,10 @@ def grid() -> list[Cell]:
     for group, settings in (("humanoid-10m-released", RELEASED_SETTINGS), ("humanoid-10m-paper", PAPER_SETTINGS)):
         for policy in ("gaussian", "unimodal"):
             cells += [Cell(group, "ppo", "Humanoid-v4", policy, seed, 10_000_000, settings=settings) for seed in SEEDS]
+    # if unimodal's 3M gain on Humanoid is a width that cannot collapse, a gaussian whose std cannot
+    # fall below unimodal's should match it (beside the gaussian, unimodal and discrete-gaussian 3M rows)
+    cells += [Cell("gaussian-floor", "ppo", "Humanoid-v4", "gaussian", seed, 3_000_000, settings=FLOOR_SETTINGS)
+              for seed in SEEDS]  # fmt: skip
     # where the gain comes from: the gaussian discretized onto the same bins, beside every head
     # (discretization alone), and on Humanoid beside gaussian and unimodal (poisson) at 1M and 3M
     for env_id in ("Hopper-v4", "HalfCheetah-v4", "Walker2d-v4", "Ant-v4"):
@@ -250,7 +258,7 @@ class Args:
         default_factory=lambda: ["ppo-heads", "trpo-acktr", "unimodal-variants", "ppo-humanoid", "ppo-num-envs",
                                  "inverted-pendulum", "humanoid-3m", "baseline-hopper", "baseline-more",
                                  "trpo-humanoid", "humanoidstandup", "humanoid-10m", "discrete-gaussian",
-                                 "humanoid-10m-released+humanoid-10m-paper", "acktr-paper"]
+                                 "humanoid-10m-released+humanoid-10m-paper", "gaussian-floor", "acktr-paper"]
     )  # fmt: skip
     """groups of the grid to run, in this order; groups joined by "+" (a+b) run seed-major together"""
     workers: int = 2

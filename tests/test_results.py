@@ -151,6 +151,14 @@ def test_the_discrete_gaussian_is_read_against_gaussian_and_unimodal_of_its_env_
     assert results.figure_stem("discrete-gaussian", "Hopper-v4", 300_000, cells) == "discrete-gaussian_Hopper-v4"
 
 
+def test_the_gaussian_with_a_floor_is_read_beside_the_3m_humanoid_rows():
+    together = results.cells_read_together("gaussian-floor", sweep.grid())
+    humanoid_3m = [c for c in together if (c.env_id, c.total_timesteps) == ("Humanoid-v4", 3_000_000)]
+    for label in (results.FLOOR_ROW, "gaussian", "unimodal (poisson)", "discrete-gaussian"):
+        assert sorted(c.seed for c in humanoid_3m if c.label == label) == list(sweep.SEEDS), label
+    assert len(together) == len(humanoid_3m) == 4 * 3
+
+
 @statistics
 def test_a_comparison_row_needs_two_seeds_a_side():
     cells = [sweep.Cell("discrete-gaussian", "ppo", "Hopper-v4", "discrete-gaussian", seed, 300_000) for seed in (1, 2)]

@@ -170,6 +170,19 @@ def test_cells_with_other_settings_run_them_and_name_them():
     assert paper.command()[paper.command().index("--gamma") + 1] == "0.98" and "gamma 0.98" in paper.label
 
 
+def test_the_floor_group_is_the_default_gaussian_with_the_measured_min_std_queued_after_the_10m_groups():
+    cells = [cell for cell in sweep.grid() if cell.group == "gaussian-floor"]
+    floor = sweep.FLOOR_SETTINGS[0][1]
+    assert [cell.seed for cell in cells] == list(sweep.SEEDS) and 0 < float(floor) < 1
+    assert cells[0].label == f"gaussian, min std {floor}"
+    assert cells[0].run_id == f"ppo__Humanoid-v4__gaussian__K11__3000000__minstd{floor}__s1"
+    command = cells[0].command()
+    assert command[command.index("--min-std") + 1] == floor and "--learning-rate" not in command
+    queue = [sweep.Args().groups.index(group) for group in ("humanoid-10m-released+humanoid-10m-paper",
+                                                            "gaussian-floor", "acktr-paper")]  # fmt: skip
+    assert queue == sorted(queue)
+
+
 def test_the_selected_groups_come_group_by_group_and_an_unknown_one_is_an_error():
     cells = sweep.selected_cells(["humanoid-10m-released+humanoid-10m-paper", "trpo-acktr"])
     groups = list(dict.fromkeys(cell.group for cell in cells))
