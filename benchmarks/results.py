@@ -50,8 +50,12 @@ COMPARISONS = {
     ),
     # a gaussian whose width cannot collapse against the gaussian, unimodal and the discretized gaussian
     "gaussian-floor": ((FLOOR_ROW, "gaussian"), ("unimodal (poisson)", FLOOR_ROW), (FLOOR_ROW, "discrete-gaussian")),
-    # ACKTR: each K against the gaussian
-    "acktr-paper": tuple((f"unimodal (poisson){k}", "gaussian") for k in (", K 9", "", ", K 15")),
+    # ACKTR: each K against the gaussian, then the largest K against the smallest (the paper's
+    # figure plots K = 9, 11, 15; its text states no order among them)
+    "acktr-paper": (
+        *((f"unimodal (poisson){k}", "gaussian") for k in (", K 9", "", ", K 15")),
+        ("unimodal (poisson), K 15", "unimodal (poisson), K 9"),
+    ),
     # the headline under the paper's settings and its released script's, each against the gaussian
     # with the same settings and against the same head with this project's defaults
     **{
