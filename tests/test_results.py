@@ -160,6 +160,13 @@ def test_the_gaussian_with_a_floor_is_read_beside_the_3m_humanoid_rows():
 
 
 @statistics
+def test_every_compared_row_is_a_row_of_the_grid():
+    # a misspelt label would match no record and its comparison would silently never be printed
+    labels = {cell.label for cell in sweep.grid()}
+    for group, pairs in results.COMPARISONS.items():
+        assert {label for pair in pairs for label in pair} <= labels, group
+
+
 def test_a_comparison_row_needs_two_seeds_a_side():
     cells = [sweep.Cell("discrete-gaussian", "ppo", "Hopper-v4", "discrete-gaussian", seed, 300_000) for seed in (1, 2)]
     others = [sweep.Cell("ppo-heads", "ppo", "Hopper-v4", "gaussian", seed, 300_000) for seed in (1, 2)]
