@@ -167,6 +167,7 @@ def test_every_compared_row_is_a_row_of_the_grid():
         assert {label for pair in pairs for label in pair} <= labels, group
 
 
+@statistics
 def test_a_comparison_row_needs_two_seeds_a_side():
     cells = [sweep.Cell("discrete-gaussian", "ppo", "Hopper-v4", "discrete-gaussian", seed, 300_000) for seed in (1, 2)]
     others = [sweep.Cell("ppo-heads", "ppo", "Hopper-v4", "gaussian", seed, 300_000) for seed in (1, 2)]
