@@ -159,7 +159,6 @@ def test_the_gaussian_with_a_floor_is_read_beside_the_3m_humanoid_rows():
     assert len(together) == len(humanoid_3m) == 4 * 3
 
 
-@statistics
 def test_every_compared_row_is_a_row_of_the_grid():
     # a misspelt label would match no record and its comparison would silently never be printed
     labels = {cell.label for cell in sweep.grid()}
