@@ -260,14 +260,15 @@ def plot_across_tasks(script: str, steps: int, heads: dict[str, dict]) -> str:
     """The final return's cross-task aggregates of one script and budget, drawn by rliable: a bar
     per head over its interval, a tick at its point estimate. Returns the figure's file name."""
     names = {head: f"{head} ({len(estimate['tasks'])} tasks)" for head, estimate in heads.items()}
+    row_height = 0.6  # inches a head
     figure, axes = plot_utils.plot_interval_estimates(
         {names[head]: estimate["point"] for head, estimate in heads.items()},
         {names[head]: estimate["interval"] for head, estimate in heads.items()},
         metric_names=["P(head > gaussian)", "IQM, gaussian = 1"],
         xlabel=f"{script}, {steps:,} steps, final return (95 % stratified bootstrap intervals)",
-        xlabel_y_coordinate=-0.12,
+        xlabel_y_coordinate=-0.5 / (row_height * len(heads)),  # 0.5 in below the figure, any height
         subfigure_width=4.5,
-        row_height=0.6,
+        row_height=row_height,
     )
     for axis, level in zip(axes, (0.5, 1.0), strict=True):  # no difference from the gaussian
         axis.axvline(level, color="k", linestyle="--", linewidth=1)
